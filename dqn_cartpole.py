@@ -97,7 +97,9 @@ class Config:
     gradient_steps: int = 64
     """Gradient steps done inside each call (train_every of both: one per env step)."""
     target_sync_every: int = 500
-    """Gradient steps between hard copies of the online network into the target network."""
+    """Gradient steps between two updates of the target network."""
+    target_tau: float = 1.0
+    """Each update sets target = tau * online + (1 - tau) * target: 1.0 is a hard copy."""
     loss: str = "huber"
     """TD loss: 'huber' or 'mse'."""
     max_grad_norm: float = 10.0
@@ -135,6 +137,8 @@ class Config:
         for name in ("epsilon_start", "epsilon_end", "epsilon_decay"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}.")
+        if not 0.0 < self.target_tau <= 1.0:
+            raise ValueError(f"target_tau must lie in (0, 1], got {self.target_tau}.")
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must lie in [0, 1), got {self.gamma}.")
         if not self.learning_rate > 0:
@@ -302,38 +306,34 @@ class DQN:
     def __init__(self, observation_space, action_space, config: Config):
         self.gamma = config.gamma
         self.target_sync_every = config.target_sync_every
+        self.target_tau = config.target_tau
         self.q_network = build_q_network(observation_space, action_space, config.hidden_units)
         self.target_network = build_q_network(observation_space, action_space, config.hidden_units)
         self.target_network.set_weights(self.q_network.get_weights())
         clipnorm = None if math.isinf(config.max_grad_norm) else config.max_grad_norm
-        self.optimizer = keras.optimizers.Adam(config.learning_rate, clipnorm=clipnorm)
+        self.optimizer = keras.optimizers.Adam(config.learning_rate, global_clipnorm=clipnorm)
         self.optimizer.build(self.q_network.trainable_variables)
         self.loss_fn = LOSSES[config.loss]()
-        obs_spec = tf.TensorSpec((None, *observation_space.shape), tf.float32)
-        self._greedy = tf.function(self._greedy_actions, input_signature=[obs_spec])
+        self.greedy_actions = greedy_policy(self.q_network)
 
-    def _greedy_actions(self, states):
-        return tf.argmax(self.q_network(states), axis=-1, output_type=tf.int32)
-
-    def greedy_actions(self, states: np.ndarray) -> np.ndarray:
-        """argmax_a Q(s, a) for a batch of states: one compiled call for all of them."""
-        return self._greedy(states).numpy()
-
-    def _gradient_step(self, batch: Batch):
+    def td_loss(self, batch: Batch):
+        """The loss between Q(s, a) of the actions taken and their TD targets."""
         targets = td_targets(
             batch.rewards, batch.terminated, self.target_network(batch.next_states), self.gamma
         )
+        q_taken = tf.gather(self.q_network(batch.states), batch.actions, batch_dims=1)
+        return self.loss_fn(targets, q_taken)
+
+    def _gradient_step(self, batch: Batch):
         with tf.GradientTape() as tape:
-            q_values = self.q_network(batch.states, training=True)
-            q_taken = tf.gather(q_values, batch.actions, batch_dims=1)
-            loss = self.loss_fn(targets, q_taken)
+            loss = self.td_loss(batch)
         grads = tape.gradient(loss, self.q_network.trainable_variables)
         self.optimizer.apply(grads, self.q_network.trainable_variables)
         # The target network stays still between syncs, so the regression target does
         # not move with every step: the crucial difference from plain Q-learning.
         if self.optimizer.iterations % self.target_sync_every == 0:
             for target, online in zip(self.target_network.weights, self.q_network.weights):
-                target.assign(online)
+                target.assign(self.target_tau * online + (1.0 - self.target_tau) * target)
         return loss
 
     @tf.function(jit_compile=True)
@@ -374,21 +374,12 @@ def select_actions(greedy: Callable, states: np.ndarray, epsilon: float, n_actio
 # --------------------------------------------------------------------------------------
 # Evaluation and playing: several episodes side by side, one network call per step.
 # --------------------------------------------------------------------------------------
-def run_episodes(
-    policy: Callable,
-    env_id: str,
-    seeds: list[int],
-    max_steps: int | None = None,
-    frames: list | None = None,
-) -> list[float]:
-    """Play one episode per seed with `policy` (batch of states -> actions); return the returns.
+def run_episodes(policy: Callable, envs: list[gym.Env], seeds: list[int], frames: list | None = None) -> list[float]:
+    """Play one episode in each env, side by side, with `policy` (batch of states -> actions).
 
-    With `frames`, the first episode is rendered (rgb_array) and its frames appended to it.
+    Returns the episode returns. With `frames`, envs[0] (made with render_mode="rgb_array")
+    is rendered after every step and its frames appended to the list.
     """
-    envs = [
-        make_env(env_id, "rgb_array" if frames is not None and i == 0 else None, max_steps)
-        for i in range(len(seeds))
-    ]
     states = np.stack([env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]).astype(np.float32)
     returns = np.zeros(len(envs))
     running = np.ones(len(envs), dtype=bool)
@@ -403,15 +394,17 @@ def run_episodes(
             running[i] = not (terminated or truncated)
             if frames is not None and i == 0:
                 frames.append(envs[0].render())
-    for env in envs:
-        env.close()
     return returns.tolist()
 
 
-def greedy_policy(q_network: keras.Model) -> Callable:
-    """A compiled greedy policy for a (loaded) Q-network."""
-    act = tf.function(lambda states: tf.argmax(q_network(states), axis=-1, output_type=tf.int32))
-    return lambda states: act(tf.convert_to_tensor(states, tf.float32)).numpy()
+def greedy_policy(q_network: keras.Model) -> Callable[[np.ndarray], np.ndarray]:
+    """argmax_a Q(s, a) for a batch of states, as one compiled call for the whole batch."""
+    states = tf.TensorSpec((None, *q_network.input_shape[1:]), tf.float32)
+    act = tf.function(lambda s: tf.argmax(q_network(s), axis=-1, output_type=tf.int32))
+    # A concrete function skips tf.function's per-call argument matching: this call runs
+    # once per environment step, where that overhead would cost more than the network.
+    act = act.get_concrete_function(states)
+    return lambda batch: act(tf.constant(batch, tf.float32)).numpy()
 
 
 def random_policy(n_actions: int, seed: int) -> Callable:
@@ -641,6 +634,7 @@ def train(
     next_eval = (env_steps // config.eval_every + 1) * config.eval_every
     loss, solved_step, last_checkpoint = math.nan, None, None
     eval_seeds = list(range(EVAL_SEED, EVAL_SEED + config.eval_episodes))
+    eval_envs = [make_env(config.env_id) for _ in eval_seeds]
     t0 = time.perf_counter() - start["wall_seconds"]
 
     def progress_state(epsilon):
@@ -680,7 +674,7 @@ def train(
                        "wall_seconds": round(time.perf_counter() - t0, 3)}  # fmt: skip
                 if env_steps >= next_eval:
                     next_eval = (env_steps // config.eval_every + 1) * config.eval_every
-                    row["eval_return"] = float(np.mean(run_episodes(agent.greedy_actions, config.env_id, eval_seeds)))
+                    row["eval_return"] = float(np.mean(run_episodes(agent.greedy_actions, eval_envs, eval_seeds)))
                     if row["eval_return"] > best_eval:
                         best_eval, best_episode = row["eval_return"], episode
                         save_checkpoint(paths.best, agent, progress_state(epsilon))
@@ -718,7 +712,7 @@ def train(
     write_log(paths.log, rows)
     fig = plot_rewards(rows, threshold, checkpoints, best_episode)
     atomic_write(paths.plot, fig.savefig)
-    for e in envs:
+    for e in envs + eval_envs:
         e.close()
     return TrainResult(rows, best_eval, best_episode, solved_step, stop.signal, last_checkpoint)
 
@@ -736,7 +730,8 @@ def restore(agent: DQN, checkpoint: Path, env: gym.Env) -> dict:
             progress = json.loads(str(state["progress"]))
         agent.target_network.set_weights(targets)
         for variable, value in zip(agent.optimizer.variables, opt_vars):
-            variable.assign(value)
+            if variable is not agent.optimizer.learning_rate:  # a --learning-rate given now wins
+                variable.assign(value)
     except Exception as error:
         raise ValueError(f"cannot resume from {sidecar}: it does not match this network ({error}).") from None
     return progress
@@ -788,15 +783,16 @@ def play(
         raise ValueError(f"max_steps must be a positive whole number, got {max_steps}.")
     if gif is not None and not Path(gif).resolve().parent.is_dir():
         raise ValueError(f"the folder of --gif {gif} does not exist.")
-    env = make_env(env_id)
-    if checkpoint is None:
-        policy = random_policy(int(env.action_space.n), seed)
-    else:
-        policy = greedy_policy(load_q_network(checkpoint, env))
-    env.close()
-    frames = [] if gif else None
     seeds = list(range(seed, seed + episodes))
-    returns = run_episodes(policy, env_id, seeds, max_steps=max_steps, frames=frames)
+    envs = [make_env(env_id, "rgb_array" if gif and i == 0 else None, max_steps) for i in range(episodes)]
+    if checkpoint is None:
+        policy = random_policy(int(envs[0].action_space.n), seed)
+    else:
+        policy = greedy_policy(load_q_network(checkpoint, envs[0]))
+    frames = [] if gif else None
+    returns = run_episodes(policy, envs, seeds, frames)
+    for e in envs:
+        e.close()
     for i, (s, r) in enumerate(zip(seeds, returns), 1):
         echo(f"episode {i} (seed {s}): return {r:g}")
     echo(f"mean return {np.mean(returns):.1f} over {episodes} episodes")
@@ -849,7 +845,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--preset", choices=sorted(PRESETS), default="default",
                    help="starting hyperparameters: ours (default) or the tutorial's (article)")  # fmt: skip
-    t.add_argument("--models-dir", default="models", help="where checkpoints go (default: models)")
+    t.add_argument("--models-dir", help="where checkpoints go (default: models, or the folder of --resume)")
     t.add_argument("--plots-dir", default="plots", help="where the plot and CSV log go (default: plots)")
     t.add_argument("--overwrite", action="store_true", help="replace an earlier run's files in those folders")
     t.add_argument(
@@ -891,11 +887,12 @@ def main(argv: list[str] | None = None) -> int:
             play(args.checkpoint, args.env, args.episodes, args.seed, args.max_steps, args.gif)
             return 0
         config = config_from_args(args)
-        result = train(config, args.models_dir, args.plots_dir, args.resume, args.overwrite, not args.quiet)
+        models_dir = args.models_dir or (Path(args.resume).parent if args.resume else "models")
+        result = train(config, models_dir, args.plots_dir, args.resume, args.overwrite, not args.quiet)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    paths = RunPaths(Path(args.models_dir), Path(args.plots_dir))
+    paths = RunPaths(Path(models_dir), Path(args.plots_dir))
     if result.interrupted is not None:
         name = signal.Signals(result.interrupted).name
         print(f"stopped by {name}: saved {result.last_checkpoint}, {paths.log} and {paths.plot}")

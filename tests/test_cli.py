@@ -1,0 +1,135 @@
+"""The command line as a user meets it: train and play as subprocesses, headless."""
+
+import csv
+import json
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import ROOT, SCRIPT, SHIPPED, TINY, run_cli
+from PIL import Image
+
+
+def read_log(plots_dir):
+    with open(plots_dir / "training_log.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_train_writes_checkpoints_best_plot_and_log(tmp_path):
+    models, plots = tmp_path / "m", tmp_path / "p"
+    result = run_cli("train", *TINY, "--models-dir", str(models), "--plots-dir", str(plots))
+    assert result.returncode == 0, result.stderr
+    assert (models / "episode_0010.keras").is_file()
+    assert (models / "best.keras").is_file()
+    assert (plots / "rewards.png").stat().st_size > 10_000
+    rows = read_log(plots)
+    assert {"episode", "env_steps", "return", "epsilon", "loss", "eval_return", "wall_seconds"} <= set(rows[0])
+    assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
+    assert any(r["eval_return"] for r in rows) and any(not r["eval_return"] for r in rows)
+    assert not list(tmp_path.rglob(".*.tmp*")) and not list(tmp_path.rglob(".episode*"))
+    # Nothing but our own lines: no TensorFlow start-up log, no traceback.
+    assert "I0000" not in result.stderr and "absl" not in result.stderr and "Traceback" not in result.stderr
+    assert "done:" in result.stdout
+    # A second run into the same folders is refused, and the first run's files stay.
+    before = (models / "best.keras").read_bytes()
+    again = run_cli("train", *TINY, "--models-dir", str(models), "--plots-dir", str(plots))
+    assert again.returncode == 2
+    assert "--overwrite" in again.stderr and len(again.stderr.strip().splitlines()) == 1
+    assert (models / "best.keras").read_bytes() == before
+
+
+def test_the_same_seed_gives_the_same_returns_run_to_run(tmp_path):
+    logs = []
+    for name in ("a", "b"):
+        result = run_cli("train", *TINY, "--seed", "3", "--models-dir", str(tmp_path / name),
+                         "--plots-dir", str(tmp_path / name))  # fmt: skip
+        assert result.returncode == 0, result.stderr
+        logs.append([(r["return"], r["loss"], r["eval_return"]) for r in read_log(tmp_path / name)])
+    assert logs[0] == logs[1]
+    assert any(loss for _, loss, _ in logs[0])  # the runs did train
+
+
+def mean_return(stdout: str) -> float:
+    last = stdout.strip().splitlines()[-1]
+    match = re.fullmatch(r"mean return (\S+) over (\d+) episodes", last)
+    assert match, last
+    return float(match.group(1))
+
+
+def test_play_the_shipped_checkpoint_headless_solves_cartpole():
+    result = run_cli("play", str(SHIPPED.relative_to(ROOT)), "--episodes", "20")
+    assert result.returncode == 0, result.stderr
+    assert len(result.stdout.strip().splitlines()) == 21
+    assert mean_return(result.stdout) >= 475
+
+
+def test_play_writes_a_gif_of_the_first_episode(tmp_path):
+    gif = tmp_path / "agent.gif"
+    result = run_cli("play", str(SHIPPED), "--episodes", "1", "--gif", str(gif))
+    assert result.returncode == 0, result.stderr
+    with Image.open(gif) as image:
+        assert image.n_frames >= 200
+
+
+def test_the_random_agent_fails_quickly_and_lifting_the_limit_lets_the_trained_one_go_on():
+    random_agent = run_cli("play", "--random", "--episodes", "20")
+    assert random_agent.returncode == 0, random_agent.stderr
+    assert mean_return(random_agent.stdout) < 50
+    long = run_cli("play", str(SHIPPED), "--episodes", "3", "--max-steps", "2000")
+    assert long.returncode == 0, long.stderr
+    assert mean_return(long.stdout) > 500
+
+
+def start_training(tmp_path, *extra):
+    models, plots = tmp_path / "m", tmp_path / "p"
+    command = [sys.executable, str(SCRIPT), "train", "--quiet", "--checkpoint-every", "5",
+               "--total-steps", "1000000", "--episodes", "100000", "--no-early-stop",
+               "--models-dir", str(models), "--plots-dir", str(plots), *extra]  # fmt: skip
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (models / "episode_0010.keras").exists():  # well inside the training loop
+        assert process.poll() is None and time.time() < deadline, process.communicate()
+        time.sleep(0.2)
+    return process, models, plots
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_saves_everything_and_exits_with_its_code(tmp_path, sig, code):
+    process, models, plots = start_training(tmp_path)
+    process.send_signal(sig)
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == code, stderr
+    rows = read_log(plots)
+    last = models / f"episode_{int(rows[-1]['episode']):04d}.keras"
+    assert last.is_file() and last.with_suffix(".state.npz").is_file()
+    assert (plots / "rewards.png").is_file()
+    assert f"stopped by {sig.name}" in stdout and str(last) in stdout
+    assert "Traceback" not in stderr
+
+
+def test_resume_continues_counters_epsilon_and_log(tmp_path):
+    process, models, plots = start_training(tmp_path)
+    process.send_signal(signal.SIGINT)
+    process.communicate(timeout=120)
+    first = read_log(plots)
+    checkpoint = models / f"episode_{int(first[-1]['episode']):04d}.keras"
+    with np.load(checkpoint.with_suffix(".state.npz")) as state:
+        saved = json.loads(str(state["progress"]))
+    assert saved["episode"] == len(first)
+
+    more = len(first) + 15
+    result = run_cli("train", "--resume", str(checkpoint), "--episodes", str(more), "--quiet",
+                     "--plots-dir", str(plots))  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    rows = read_log(plots)
+    assert rows[: len(first)] == first  # the CSV continues where it stopped
+    assert [int(r["episode"]) for r in rows] == list(range(1, more + 1))
+    new = rows[len(first)]
+    assert int(new["env_steps"]) > int(first[-1]["env_steps"])  # the step counter carried on
+    assert float(new["epsilon"]) <= float(first[-1]["epsilon"]) < 1.0  # and epsilon did not restart
+    with np.load((models / f"episode_{more:04d}.keras").with_suffix(".state.npz")) as state:
+        assert int(state["optimizer_0"]) > 0  # the optimizer's step count was restored, then advanced

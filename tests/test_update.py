@@ -1,0 +1,58 @@
+import numpy as np
+
+from dqn_cartpole import DQN, Batch, Config, make_env, td_targets
+
+
+def test_td_target_drops_the_bootstrap_only_on_terminal_states():
+    rewards = np.array([1.0, 1.0, 0.5], np.float32)
+    # first: the pole fell (terminated); second: the 500-step limit (truncated, so not
+    # terminal in the stored transition); third: an ordinary step.
+    terminated = np.array([1.0, 0.0, 0.0], np.float32)
+    next_q = np.array([[2.0, 5.0], [3.0, 4.0], [-1.0, -2.0]], np.float32)
+    targets = td_targets(rewards, terminated, next_q, gamma=0.9).numpy()
+    np.testing.assert_allclose(targets, [1.0, 1.0 + 0.9 * 4.0, 0.5 + 0.9 * -1.0])
+
+
+def make_agent(**overrides) -> DQN:
+    env = make_env("CartPole-v1")
+    return DQN(env.observation_space, env.action_space, Config(**overrides))
+
+
+def fixed_batch(size: int = 32) -> Batch:
+    rng = np.random.default_rng(0)
+    return Batch(
+        states=rng.normal(size=(size, 4)).astype(np.float32),
+        actions=rng.integers(2, size=size).astype(np.int32),
+        rewards=np.ones(size, np.float32),
+        next_states=rng.normal(size=(size, 4)).astype(np.float32),
+        terminated=(rng.random(size) < 0.2).astype(np.float32),
+    )
+
+
+def repeat(batch: Batch, times: int) -> Batch:
+    return Batch(*(np.stack([field] * times) for field in batch))
+
+
+def test_the_train_step_lowers_the_td_loss_on_a_fixed_batch():
+    agent = make_agent(target_sync_every=10_000)
+    batch = fixed_batch()
+    before = float(agent.td_loss(batch))
+    agent.train(repeat(batch, 20))
+    after = float(agent.td_loss(batch))
+    assert after < 0.8 * before
+
+
+def weights_equal(a, b) -> bool:
+    return all(np.array_equal(x, y) for x, y in zip(a.get_weights(), b.get_weights(), strict=True))
+
+
+def test_the_target_network_changes_only_on_sync():
+    agent = make_agent(target_sync_every=5)
+    initial_target = [w.copy() for w in agent.target_network.get_weights()]
+    agent.train(repeat(fixed_batch(), 4))  # gradient steps 1-4: no sync yet
+    assert all(np.array_equal(w, v) for w, v in zip(agent.target_network.get_weights(), initial_target))
+    assert not weights_equal(agent.q_network, agent.target_network)
+    agent.train(repeat(fixed_batch(), 1))  # step 5: hard copy
+    assert weights_equal(agent.q_network, agent.target_network)
+    agent.train(repeat(fixed_batch(), 2))  # steps 6-7: the online network moves on alone
+    assert not weights_equal(agent.q_network, agent.target_network)
