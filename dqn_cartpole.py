@@ -20,11 +20,9 @@ import contextlib  # noqa: E402
 import csv  # noqa: E402
 import dataclasses  # noqa: E402
 import inspect  # noqa: E402
-import io  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import os  # noqa: E402
-import random  # noqa: E402
 import signal  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -32,7 +30,8 @@ import zipfile  # noqa: E402
 from collections import deque  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import Callable, NamedTuple  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from typing import NamedTuple  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
@@ -160,7 +159,9 @@ class Config:
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {sorted(LOSSES)}, got {self.loss!r}.")
         if self.epsilon_schedule not in ("linear", "episode"):
-            raise ValueError(f"epsilon_schedule must be 'linear' or 'episode', got {self.epsilon_schedule!r}.")
+            raise ValueError(
+                f"epsilon_schedule must be 'linear' or 'episode', got {self.epsilon_schedule!r}."
+            )
 
 
 # The tutorial's own settings (see the article brief): one environment, a 4x16 network, MSE,
@@ -204,6 +205,8 @@ PLAY_SEED = 200_000  # `play` uses its own range, so a checkpoint is judged on u
 
 def make_env(env_id: str, render_mode: str | None = None, max_steps: int | None = None) -> gym.Env:
     """Create a Gymnasium env, refusing any that this DQN cannot drive."""
+    if render_mode == "rgb_array":
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # draw off-screen: no display needed
     try:
         env = gym.make(env_id, render_mode=render_mode, max_episode_steps=max_steps)
     except gym.error.Error as error:
@@ -374,7 +377,9 @@ def select_actions(greedy: Callable, states: np.ndarray, epsilon: float, n_actio
 # --------------------------------------------------------------------------------------
 # Evaluation and playing: several episodes side by side, one network call per step.
 # --------------------------------------------------------------------------------------
-def run_episodes(policy: Callable, envs: list[gym.Env], seeds: list[int], frames: list | None = None) -> list[float]:
+def run_episodes(
+    policy: Callable, envs: list[gym.Env], seeds: list[int], frames: list | None = None
+) -> list[float]:
     """Play one episode in each env, side by side, with `policy` (batch of states -> actions).
 
     Returns the episode returns. With `frames`, envs[0] (made with render_mode="rgb_array")
@@ -416,12 +421,17 @@ def random_policy(n_actions: int, seed: int) -> Callable:
 # Saving: every file is written to a temporary name in its folder, then renamed over the
 # target, so an interrupted save never leaves a truncated file where a good one was.
 # --------------------------------------------------------------------------------------
+UMASK = os.umask(0o022)
+os.umask(UMASK)
+
+
 def atomic_write(path: Path, write: Callable[[str], object]) -> None:
     """Call write(temp_path) and move the result to `path` in one step (os.replace)."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~UMASK)  # mkstemp makes files private; give them the usual mode
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -619,7 +629,9 @@ def train(
     agent = DQN(env.observation_space, env.action_space, config)
     if resume is not None:
         start = restore(agent, Path(resume), env)
-    memory = ReplayMemory(config.memory_size, env.observation_space.shape[0], seed=[config.seed, start["env_steps"]])
+    memory = ReplayMemory(
+        config.memory_size, env.observation_space.shape[0], seed=[config.seed, start["env_steps"]]
+    )
     envs = [env] + [make_env(config.env_id) for _ in range(config.num_envs - 1)]
     states = np.stack(
         [e.reset(seed=config.seed + i + start["env_steps"])[0] for i, e in enumerate(envs)]
@@ -674,7 +686,9 @@ def train(
                        "wall_seconds": round(time.perf_counter() - t0, 3)}  # fmt: skip
                 if env_steps >= next_eval:
                     next_eval = (env_steps // config.eval_every + 1) * config.eval_every
-                    row["eval_return"] = float(np.mean(run_episodes(agent.greedy_actions, eval_envs, eval_seeds)))
+                    row["eval_return"] = float(
+                        np.mean(run_episodes(agent.greedy_actions, eval_envs, eval_seeds))
+                    )
                     if row["eval_return"] > best_eval:
                         best_eval, best_episode = row["eval_return"], episode
                         save_checkpoint(paths.best, agent, progress_state(epsilon))
@@ -722,7 +736,9 @@ def restore(agent: DQN, checkpoint: Path, env: gym.Env) -> dict:
     agent.q_network.set_weights(load_q_network(checkpoint, env).get_weights())
     sidecar = state_path(checkpoint)
     if not sidecar.is_file():
-        raise ValueError(f"{checkpoint} has no resume state beside it ({sidecar.name}); it can be played, not resumed.")
+        raise ValueError(
+            f"{checkpoint} has no resume state beside it ({sidecar.name}); it can be played, not resumed."
+        )
     try:
         with np.load(sidecar) as state:
             targets = [state[f"target_{i}"] for i in range(len(agent.target_network.weights))]
@@ -743,7 +759,9 @@ def resume_config(checkpoint: str | os.PathLike) -> Config:
     if not Path(checkpoint).is_file():
         raise ValueError(f"checkpoint {checkpoint} does not exist.")
     if not sidecar.is_file():
-        raise ValueError(f"{checkpoint} has no resume state beside it ({sidecar.name}); it can be played, not resumed.")
+        raise ValueError(
+            f"{checkpoint} has no resume state beside it ({sidecar.name}); it can be played, not resumed."
+        )
     try:
         with np.load(sidecar) as state:
             saved = json.loads(str(state["progress"]))["config"]
@@ -756,15 +774,22 @@ def resume_config(checkpoint: str | os.PathLike) -> Config:
 # --------------------------------------------------------------------------------------
 # Playing a checkpoint headless (and an optional GIF of the first episode)
 # --------------------------------------------------------------------------------------
-def save_gif(frames: list, path: Path, fps: int = 50) -> None:
+def save_gif(frames: list, path: Path, every: int = 2, scale: float = 0.5) -> int:
+    """Write every `every`-th rgb_array frame, resized by `scale`, as a looping GIF; return its frame count."""
     from PIL import Image  # Pillow comes with matplotlib
 
-    images = [Image.fromarray(f) for f in frames]
-    atomic_write(
-        path,
-        lambda tmp: images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
-                                   duration=1000 // fps, loop=0),  # fmt: skip
-    )
+    images = [Image.fromarray(f) for f in frames[::every]]
+    size = (int(images[0].width * scale), int(images[0].height * scale))
+    images = [image.resize(size) for image in images]
+    fps = 50 / every  # CartPole advances 0.02 s per step: play it in real time
+
+    def write(tmp):
+        images[0].save(
+            tmp, format="GIF", save_all=True, append_images=images[1:], duration=1000 / fps, loop=0
+        )
+
+    atomic_write(path, write)
+    return len(images)
 
 
 def play(
@@ -797,8 +822,7 @@ def play(
         echo(f"episode {i} (seed {s}): return {r:g}")
     echo(f"mean return {np.mean(returns):.1f} over {episodes} episodes")
     if gif:
-        save_gif(frames, Path(gif))
-        echo(f"wrote {gif} ({len(frames)} frames)")
+        echo(f"wrote {gif} ({save_gif(frames, Path(gif))} frames)")
     return returns
 
 
@@ -862,7 +886,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--random", action="store_true", help="play the random agent instead")
     p.add_argument("--env", default="CartPole-v1", help="environment id (default: CartPole-v1)")
     p.add_argument("--episodes", type=int, default=10, help="episodes to play (default: 10)")
-    p.add_argument("--seed", type=int, default=PLAY_SEED, help=f"seed of the first episode (default: {PLAY_SEED})")
+    p.add_argument(
+        "--seed", type=int, default=PLAY_SEED, help=f"seed of the first episode (default: {PLAY_SEED})"
+    )
     p.add_argument("--max-steps", type=int, help="episode step limit, e.g. 5000 to lift CartPole's 500")
     p.add_argument("--gif", metavar="PATH", help="write an animation of the first episode")
     return parser

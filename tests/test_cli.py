@@ -27,7 +27,9 @@ def test_train_writes_checkpoints_best_plot_and_log(tmp_path):
     assert (models / "best.keras").is_file()
     assert (plots / "rewards.png").stat().st_size > 10_000
     rows = read_log(plots)
-    assert {"episode", "env_steps", "return", "epsilon", "loss", "eval_return", "wall_seconds"} <= set(rows[0])
+    assert {"episode", "env_steps", "return", "epsilon", "loss", "eval_return", "wall_seconds"} <= set(
+        rows[0]
+    )
     assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
     assert any(r["eval_return"] for r in rows) and any(not r["eval_return"] for r in rows)
     assert not list(tmp_path.rglob(".*.tmp*")) and not list(tmp_path.rglob(".episode*"))
@@ -87,7 +89,7 @@ def test_the_random_agent_fails_quickly_and_lifting_the_limit_lets_the_trained_o
 def start_training(tmp_path, *extra):
     models, plots = tmp_path / "m", tmp_path / "p"
     command = [sys.executable, str(SCRIPT), "train", "--quiet", "--checkpoint-every", "5",
-               "--total-steps", "1000000", "--episodes", "100000", "--no-early-stop",
+               "--total-steps", "1000000", "--episodes", "100000", "--no-early-stop", "--learning-starts", "128",
                "--models-dir", str(models), "--plots-dir", str(plots), *extra]  # fmt: skip
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
@@ -119,7 +121,8 @@ def test_resume_continues_counters_epsilon_and_log(tmp_path):
     checkpoint = models / f"episode_{int(first[-1]['episode']):04d}.keras"
     with np.load(checkpoint.with_suffix(".state.npz")) as state:
         saved = json.loads(str(state["progress"]))
-    assert saved["episode"] == len(first)
+        updates = int(state["optimizer_0"])  # Adam's step count
+    assert saved["episode"] == len(first) and updates > 0
 
     more = len(first) + 15
     result = run_cli("train", "--resume", str(checkpoint), "--episodes", str(more), "--quiet",
@@ -132,4 +135,4 @@ def test_resume_continues_counters_epsilon_and_log(tmp_path):
     assert int(new["env_steps"]) > int(first[-1]["env_steps"])  # the step counter carried on
     assert float(new["epsilon"]) <= float(first[-1]["epsilon"]) < 1.0  # and epsilon did not restart
     with np.load((models / f"episode_{more:04d}.keras").with_suffix(".state.npz")) as state:
-        assert int(state["optimizer_0"]) > 0  # the optimizer's step count was restored, then advanced
+        assert int(state["optimizer_0"]) >= updates  # Adam's state carried on (exact check: test_update)

@@ -41,7 +41,10 @@ def one_line_error(argv, capsys) -> str:
         (["play", "{d}/empty.keras"], "empty.keras is not a Keras model file"),
         (["play", "{d}/random.keras"], "random.keras is not a Keras model file"),
         (["play", "{d}/notes.keras"], "notes.keras is not a Keras model file"),
-        (["play", "{d}/acrobot.keras"], "acrobot.keras maps (6,) to (3,), but CartPole-v1 needs (4,) to (2,)"),
+        (
+            ["play", "{d}/acrobot.keras"],
+            "acrobot.keras maps (6,) to (3,), but CartPole-v1 needs (4,) to (2,)",
+        ),
         (["play", "{d}/lambda.keras"], "lambda.keras carries code"),
         (["play", str(SHIPPED), "--gif", "{d}/no/such/folder/x.gif"], "folder of --gif"),
         (["play", str(SHIPPED), "--episodes", "0"], "episodes must be a positive"),
@@ -71,7 +74,9 @@ def test_a_bad_checkpoint_from_the_shell_prints_one_line_and_no_tensorflow_log(b
     result = run_cli("play", str(bad_files / "random.keras"))
     assert result.returncode == 2
     assert result.stdout == ""
-    assert result.stderr.strip().splitlines() == [f"error: {bad_files / 'random.keras'} is not a Keras model file (.keras)."]
+    assert result.stderr.strip().splitlines() == [
+        f"error: {bad_files / 'random.keras'} is not a Keras model file (.keras)."
+    ]
 
 
 def test_a_bad_number_from_the_shell_prints_one_line(tmp_path):

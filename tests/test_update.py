@@ -1,6 +1,6 @@
 import numpy as np
 
-from dqn_cartpole import DQN, Batch, Config, make_env, td_targets
+from dqn_cartpole import DQN, Batch, Config, make_env, restore, save_checkpoint, td_targets
 
 
 def test_td_target_drops_the_bootstrap_only_on_terminal_states():
@@ -56,3 +56,17 @@ def test_the_target_network_changes_only_on_sync():
     assert weights_equal(agent.q_network, agent.target_network)
     agent.train(repeat(fixed_batch(), 2))  # steps 6-7: the online network moves on alone
     assert not weights_equal(agent.q_network, agent.target_network)
+
+
+def test_a_checkpoint_restores_weights_target_network_and_optimizer_exactly(tmp_path):
+    agent = make_agent(target_sync_every=7)
+    agent.train(repeat(fixed_batch(), 10))  # the online network is now 3 steps ahead of its target
+    save_checkpoint(tmp_path / "c.keras", agent, {"episode": 4, "env_steps": 80})
+    fresh = make_agent(target_sync_every=7)
+    progress = restore(fresh, tmp_path / "c.keras", make_env("CartPole-v1"))
+    assert progress == {"episode": 4, "env_steps": 80}
+    assert weights_equal(agent.q_network, fresh.q_network)
+    assert weights_equal(agent.target_network, fresh.target_network)
+    assert not weights_equal(fresh.q_network, fresh.target_network)
+    for saved, restored in zip(agent.optimizer.variables, fresh.optimizer.variables, strict=True):
+        np.testing.assert_array_equal(saved.numpy(), restored.numpy())

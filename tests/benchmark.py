@@ -1,0 +1,205 @@
+"""Benchmark: our training loop against the tutorial's, time to solve, staying solved, memory.
+
+Run it on one core, as the README does:
+
+    taskset -c 0 python tests/benchmark.py
+
+`taskset -c 0` pins this process and every training run it starts to CPU 0; dqn_cartpole.py
+itself sets TensorFlow's intra- and inter-op thread pools to one thread. Not a test: pytest
+does not collect it, and it takes a few minutes.
+"""
+
+import argparse
+import csv
+import os
+import random
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from collections import deque
+from pathlib import Path
+from statistics import median
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+import dqn_cartpole as dqn  # noqa: E402
+from dqn_cartpole import keras, layers  # noqa: E402
+
+SOLVED = re.compile(r"solved: .* at episode (\d+), env step (\d+), ([\d.]+) s of training")
+
+
+def tutorial_loop(steps: int) -> float:
+    """The tutorial's way, for comparison: model.predict for every action and twice per
+    update, then model.fit on one mini-batch, after every env step. Returns env steps/s."""
+    env = dqn.make_env("CartPole-v1")
+    model = keras.Sequential(
+        [keras.Input((4,))] + [layers.Dense(16, activation="relu") for _ in range(4)] + [layers.Dense(2)]
+    )
+    model.compile(loss="mse", optimizer=keras.optimizers.Adam(0.01))
+    memory, gamma, batch_size = deque(maxlen=10_000), 0.95, 16
+    state, _ = env.reset(seed=0)
+
+    def step(explore: bool):
+        nonlocal state
+        if explore:
+            action = env.action_space.sample()
+        else:
+            action = int(np.argmax(model.predict(state[None], verbose=0)[0]))
+        next_state, reward, terminated, truncated, _ = env.step(action)
+        memory.append((state, action, next_state, reward, terminated))
+        state = env.reset()[0] if terminated or truncated else next_state
+
+    for _ in range(160):  # the tutorial's warm-up before any training, not timed
+        step(explore=True)
+    start = time.perf_counter()
+    for _ in range(steps):
+        step(explore=random.random() < 0.1)
+        batch = random.sample(memory, batch_size)
+        states = np.array([t[0] for t in batch])
+        next_states = np.array([t[2] for t in batch])
+        targets = model.predict(states, verbose=0)
+        future = model.predict(next_states, verbose=0).max(axis=1)
+        for i, (_, action, _, reward, terminated) in enumerate(batch):
+            targets[i, action] = reward if terminated else reward + gamma * future[i]
+        model.fit(states, targets, epochs=1, verbose=0)
+    return steps / (time.perf_counter() - start)
+
+
+def our_loop(total_steps: int) -> float:
+    """Our loop with the tutorial's network and batch size, one gradient step per env step,
+    no evaluation: env steps/s between 5,000 steps (compilation done) and the end."""
+    default = dqn.Config()
+    config = dqn.Config(
+        hidden_units=dqn.ARTICLE.hidden_units,
+        batch_size=dqn.ARTICLE.batch_size,
+        gradient_steps=default.train_every,  # one gradient step per env step
+        total_steps=total_steps,
+        episodes=10**6,
+        eval_every=10**9,
+        checkpoint_every=10**6,
+        early_stop=False,
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = dqn.train(config, tmp, tmp, progress=False).rows
+    warm = next(r for r in rows if r["env_steps"] >= 5000)
+    return (rows[-1]["env_steps"] - warm["env_steps"]) / (rows[-1]["wall_seconds"] - warm["wall_seconds"])
+
+
+def sampling_vs_update() -> tuple[float, float]:
+    """Median microseconds to sample 64 of 50,000 transitions, and of one gradient step."""
+    env = dqn.make_env("CartPole-v1")
+    config = dqn.Config()
+    memory = dqn.ReplayMemory(50_000, 4, seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(50_000):
+        memory.store(rng.normal(size=4), rng.integers(2), 1.0, rng.normal(size=4), False)
+    times = []
+    for _ in range(2000):
+        t = time.perf_counter()
+        memory.sample(64)
+        times.append(time.perf_counter() - t)
+    agent = dqn.DQN(env.observation_space, env.action_space, config)
+    batches = memory.sample(config.batch_size, batches=config.gradient_steps)
+    agent.train(batches)  # compile
+    calls = []
+    for _ in range(50):
+        t = time.perf_counter()
+        agent.train(batches)
+        calls.append(time.perf_counter() - t)
+    return median(times) * 1e6, median(calls) / config.gradient_steps * 1e6
+
+
+def run_training(args: list[str]) -> tuple[str, float | None, int]:
+    """Run `dqn_cartpole.py train ARGS`; return its stdout, the seconds from process start to
+    its 'solved' line (None if it never solved) and its peak resident memory in KiB."""
+    start = time.perf_counter()
+    process = subprocess.Popen(
+        [sys.executable, str(ROOT / "dqn_cartpole.py"), "train", "--quiet", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    lines, solved_at = [], None
+    for line in process.stdout:
+        if solved_at is None and line.startswith("solved:"):
+            solved_at = time.perf_counter() - start
+        lines.append(line)
+    _, status, usage = os.wait4(process.pid, 0)
+    process.returncode = os.waitstatus_to_exitcode(status)
+    if process.returncode != 0:
+        raise SystemExit(f"training failed: {' '.join(args)}")
+    return "".join(lines), solved_at, usage.ru_maxrss
+
+
+def evaluations(log: Path) -> list[tuple[int, float]]:
+    with open(log, newline="") as f:
+        return [(int(r["env_steps"]), float(r["eval_return"])) for r in csv.DictReader(f) if r["eval_return"]]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--stay-steps", type=int, default=30_000)
+    parser.add_argument("--tutorial-steps", type=int, default=60)
+    args = parser.parse_args()
+    cpus = sorted(os.sched_getaffinity(0))
+    print(f"CPUs this process may use: {cpus}; TensorFlow threads: intra 1, inter 1")
+
+    sample_us, step_us = sampling_vs_update()
+    print(
+        f"\nsample 64 of 50,000 transitions: {sample_us:.0f} us; one gradient step (batch 64): {step_us:.0f} us"
+    )
+
+    ours = our_loop(30_000)
+    theirs = tutorial_loop(args.tutorial_steps)
+    print("\n| loop (article network and batch 16, 1 gradient step per env step) | env steps/s |")
+    print("| --- | ---: |")
+    print(f"| tutorial's: predict per action, predict x2 + fit per step | {theirs:.1f} |")
+    print(f"| ours: compiled update, {dqn.Config().num_envs} envs per network call | {ours:.0f} |")
+    print(f"| ratio | {ours / theirs:.0f}x |")
+
+    results, peak = [], 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in args.seeds:
+            out = Path(tmp) / f"solve{seed}"
+            stdout, from_start, rss = run_training(["--seed", str(seed), "--models-dir", str(out),
+                                                    "--plots-dir", str(out)])  # fmt: skip
+            peak = max(peak, rss)
+            match = SOLVED.search(stdout)
+            if not match:
+                results.append((seed, None, None, None, None))
+                continue
+            step, training = int(match.group(2)), float(match.group(3))
+            out = Path(tmp) / f"stay{seed}"
+            _, _, rss = run_training(["--seed", str(seed), "--no-early-stop", "--models-dir", str(out),
+                                      "--plots-dir", str(out), "--total-steps", str(step + args.stay_steps)])  # fmt: skip
+            peak = max(peak, rss)
+            later = [r for s, r in evaluations(out / "training_log.csv") if s > step]
+            stay = sum(r >= 475 for r in later) / len(later)
+            results.append((seed, step, from_start, training, (stay, len(later), min(later))))
+
+    print(f"\n| seed | env steps to solve | s from process start | s of training | "
+          f"later evaluations >= 475 (next {args.stay_steps:,} steps) | lowest later |")  # fmt: skip
+    print("| ---: | ---: | ---: | ---: | ---: | ---: |")
+    for seed, step, from_start, training, stay in results:
+        if step is None:
+            print(f"| {seed} | not solved | | | | |")
+        else:
+            share, count, lowest = stay
+            print(
+                f"| {seed} | {step:,} | {from_start:.1f} | {training:.1f} | {share:.0%} of {count} | {lowest:.0f} |"
+            )
+    solved = [r for r in results if r[1] is not None]
+    if solved:
+        print(f"| median | {median(r[1] for r in solved):,.0f} | {median(r[2] for r in solved):.1f} | "
+              f"{median(r[3] for r in solved):.1f} | {median(r[4][0] for r in solved):.0%} | |")  # fmt: skip
+    print(f"\nsolved {len(solved)} of {len(results)} seeds; peak resident memory {peak / 1024:.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()
