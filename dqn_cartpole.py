@@ -28,9 +28,9 @@ import sys  # noqa: E402
 import tempfile  # noqa: E402
 import zipfile  # noqa: E402
 from collections import deque  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
-from collections.abc import Callable  # noqa: E402
 from typing import NamedTuple  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
@@ -79,37 +79,37 @@ class Config:
     """Most environment steps, counted over all parallel environments."""
     num_envs: int = 8
     """Environments stepped side by side, so one network call picks every env's action."""
-    hidden_units: tuple[int, ...] = (64, 64)
+    hidden_units: tuple[int, ...] = (128, 128)
     """Width of each hidden Dense(relu) layer of the Q-network."""
-    learning_rate: float = 1e-3
+    learning_rate: float = 6e-4
     """Adam learning rate."""
     gamma: float = 0.99
     """Discount factor of future rewards."""
-    memory_size: int = 50_000
+    memory_size: int = 10_000
     """Replay memory capacity; the oldest transitions are evicted first."""
-    batch_size: int = 64
+    batch_size: int = 128
     """Transitions per gradient step."""
     learning_starts: int = 1000
     """Transitions to collect before the first gradient step."""
-    train_every: int = 64
+    train_every: int = 8
     """Environment steps between two calls of the compiled training function."""
-    gradient_steps: int = 64
+    gradient_steps: int = 8
     """Gradient steps done inside each call (train_every of both: one per env step)."""
-    target_sync_every: int = 500
+    target_sync_every: int = 1
     """Gradient steps between two updates of the target network."""
-    target_tau: float = 1.0
+    target_tau: float = 0.005
     """Each update sets target = tau * online + (1 - tau) * target: 1.0 is a hard copy."""
     loss: str = "huber"
     """TD loss: 'huber' or 'mse'."""
     max_grad_norm: float = 10.0
     """Clip each gradient to this global norm ('inf' disables clipping)."""
     epsilon_schedule: str = "linear"
-    """'linear': per env step from epsilon_start to epsilon_end; 'episode': times epsilon_decay per episode."""
+    """'linear': from epsilon_start to epsilon_end over env steps; 'episode': x epsilon_decay per episode."""
     epsilon_start: float = 1.0
     """Exploration rate at the start of training."""
     epsilon_end: float = 0.05
     """Lowest exploration rate."""
-    epsilon_decay_steps: int = 10_000
+    epsilon_decay_steps: int = 3000
     """Env steps the linear schedule takes to go from epsilon_start to epsilon_end."""
     epsilon_decay: float = 0.95
     """Factor applied to epsilon after every episode by the 'episode' schedule."""
@@ -145,23 +145,17 @@ class Config:
         if not self.max_grad_norm > 0:
             raise ValueError(f"max_grad_norm must be positive (or 'inf'), got {self.max_grad_norm}.")
         if self.batch_size > self.memory_size:
-            raise ValueError(
-                f"batch_size ({self.batch_size}) cannot exceed memory_size ({self.memory_size})."
-            )
+            raise ValueError(f"batch_size ({self.batch_size}) cannot exceed memory_size ({self.memory_size}).")
         if self.learning_starts < self.batch_size:
             raise ValueError(
                 f"learning_starts ({self.learning_starts}) must be at least batch_size ({self.batch_size})."
             )
         if self.train_every % self.num_envs:
-            raise ValueError(
-                f"train_every ({self.train_every}) must be a multiple of num_envs ({self.num_envs})."
-            )
+            raise ValueError(f"train_every ({self.train_every}) must be a multiple of num_envs ({self.num_envs}).")
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {sorted(LOSSES)}, got {self.loss!r}.")
         if self.epsilon_schedule not in ("linear", "episode"):
-            raise ValueError(
-                f"epsilon_schedule must be 'linear' or 'episode', got {self.epsilon_schedule!r}."
-            )
+            raise ValueError(f"epsilon_schedule must be 'linear' or 'episode', got {self.epsilon_schedule!r}.")
 
 
 # The tutorial's own settings (see the article brief): one environment, a 4x16 network, MSE,
@@ -179,6 +173,7 @@ ARTICLE = Config(
     train_every=1,
     gradient_steps=1,
     target_sync_every=1,
+    target_tau=1.0,
     loss="mse",
     max_grad_norm=math.inf,
     epsilon_schedule="episode",
@@ -321,9 +316,7 @@ class DQN:
 
     def td_loss(self, batch: Batch):
         """The loss between Q(s, a) of the actions taken and their TD targets."""
-        targets = td_targets(
-            batch.rewards, batch.terminated, self.target_network(batch.next_states), self.gamma
-        )
+        targets = td_targets(batch.rewards, batch.terminated, self.target_network(batch.next_states), self.gamma)
         q_taken = tf.gather(self.q_network(batch.states), batch.actions, batch_dims=1)
         return self.loss_fn(targets, q_taken)
 
@@ -332,8 +325,9 @@ class DQN:
             loss = self.td_loss(batch)
         grads = tape.gradient(loss, self.q_network.trainable_variables)
         self.optimizer.apply(grads, self.q_network.trainable_variables)
-        # The target network stays still between syncs, so the regression target does
-        # not move with every step: the crucial difference from plain Q-learning.
+        # The target network trails the online one (a hard copy every C steps, or with
+        # tau < 1 a small step towards it), so the regression target does not jump with
+        # every update: the crucial difference from plain Q-learning with a network.
         if self.optimizer.iterations % self.target_sync_every == 0:
             for target, online in zip(self.target_network.weights, self.q_network.weights):
                 target.assign(self.target_tau * online + (1.0 - self.target_tau) * target)
@@ -377,9 +371,7 @@ def select_actions(greedy: Callable, states: np.ndarray, epsilon: float, n_actio
 # --------------------------------------------------------------------------------------
 # Evaluation and playing: several episodes side by side, one network call per step.
 # --------------------------------------------------------------------------------------
-def run_episodes(
-    policy: Callable, envs: list[gym.Env], seeds: list[int], frames: list | None = None
-) -> list[float]:
+def run_episodes(policy: Callable, envs: list[gym.Env], seeds: list[int], frames: list | None = None) -> list[float]:
     """Play one episode in each env, side by side, with `policy` (batch of states -> actions).
 
     Returns the episode returns. With `frames`, envs[0] (made with render_mode="rgb_array")
@@ -600,7 +592,6 @@ def train(
     resume: str | os.PathLike | None = None,
     overwrite: bool = False,
     progress: bool = True,
-    echo: Callable[[str], None] = print,
 ) -> TrainResult:
     """Train a DQN, checkpoint it, keep the best by greedy evaluation, write the log and plot."""
     from tqdm.auto import tqdm  # the notebook widget in Jupyter, a text bar in a shell
@@ -629,13 +620,11 @@ def train(
     agent = DQN(env.observation_space, env.action_space, config)
     if resume is not None:
         start = restore(agent, Path(resume), env)
-    memory = ReplayMemory(
-        config.memory_size, env.observation_space.shape[0], seed=[config.seed, start["env_steps"]]
-    )
+    memory = ReplayMemory(config.memory_size, env.observation_space.shape[0], seed=[config.seed, start["env_steps"]])
     envs = [env] + [make_env(config.env_id) for _ in range(config.num_envs - 1)]
-    states = np.stack(
-        [e.reset(seed=config.seed + i + start["env_steps"])[0] for i, e in enumerate(envs)]
-    ).astype(np.float32)
+    states = np.stack([e.reset(seed=config.seed + i + start["env_steps"])[0] for i, e in enumerate(envs)]).astype(
+        np.float32
+    )
     episode_returns = np.zeros(config.num_envs)
     episode_lengths = np.zeros(config.num_envs, dtype=int)
     n_actions = int(env.action_space.n)
@@ -644,7 +633,7 @@ def train(
     rows, checkpoints = start["rows"], start["checkpoints"]
     best_eval, best_episode = start["best_eval"], start["best_episode"]
     next_eval = (env_steps // config.eval_every + 1) * config.eval_every
-    loss, solved_step, last_checkpoint = math.nan, None, None
+    loss, solved_step = math.nan, None
     eval_seeds = list(range(EVAL_SEED, EVAL_SEED + config.eval_episodes))
     eval_envs = [make_env(config.env_id) for _ in eval_seeds]
     t0 = time.perf_counter() - start["wall_seconds"]
@@ -684,11 +673,10 @@ def train(
                        "length": int(length), "epsilon": round(epsilon, 4),
                        "loss": "" if math.isnan(loss) else round(loss, 5), "eval_return": "",
                        "wall_seconds": round(time.perf_counter() - t0, 3)}  # fmt: skip
+                rows.append(row)
                 if env_steps >= next_eval:
                     next_eval = (env_steps // config.eval_every + 1) * config.eval_every
-                    row["eval_return"] = float(
-                        np.mean(run_episodes(agent.greedy_actions, eval_envs, eval_seeds))
-                    )
+                    row["eval_return"] = float(np.mean(run_episodes(agent.greedy_actions, eval_envs, eval_seeds)))
                     if row["eval_return"] > best_eval:
                         best_eval, best_episode = row["eval_return"], episode
                         save_checkpoint(paths.best, agent, progress_state(epsilon))
@@ -700,11 +688,9 @@ def train(
                             f"{time.time() - PROCESS_START:.1f} s since start"
                         )
                         sys.stdout.flush()
-                rows.append(row)
                 if episode % config.checkpoint_every == 0:
                     checkpoints.append(episode)
-                    last_checkpoint = paths.checkpoint(episode)
-                    save_checkpoint(last_checkpoint, agent, progress_state(epsilon))
+                    save_checkpoint(paths.checkpoint(episode), agent, progress_state(epsilon))
                     write_log(paths.log, rows)
                 bar.update()
                 recent = [r["return"] for r in rows[-20:]]
@@ -717,12 +703,10 @@ def train(
                 break
     bar.close()
 
-    epsilon = epsilon_at(config, env_steps, episode)
-    if stop.signal is not None or (rows and episode not in checkpoints):
-        # A final checkpoint, so an interrupted or early-stopped run loses nothing.
+    last_checkpoint = paths.checkpoint(episode)
+    if episode not in checkpoints:  # a final checkpoint: a stopped run loses nothing
         checkpoints.append(episode)
-        last_checkpoint = paths.checkpoint(episode)
-        save_checkpoint(last_checkpoint, agent, progress_state(epsilon))
+        save_checkpoint(last_checkpoint, agent, progress_state(epsilon_at(config, env_steps, episode)))
     write_log(paths.log, rows)
     fig = plot_rewards(rows, threshold, checkpoints, best_episode)
     atomic_write(paths.plot, fig.savefig)
@@ -731,44 +715,44 @@ def train(
     return TrainResult(rows, best_eval, best_episode, solved_step, stop.signal, last_checkpoint)
 
 
-def restore(agent: DQN, checkpoint: Path, env: gym.Env) -> dict:
-    """Load weights, target network and optimizer state saved by save_checkpoint."""
-    agent.q_network.set_weights(load_q_network(checkpoint, env).get_weights())
+def load_state(checkpoint: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict]:
+    """The resume state saved beside a checkpoint: its arrays and its progress record."""
+    checkpoint = Path(checkpoint)
     sidecar = state_path(checkpoint)
+    if not checkpoint.is_file():
+        raise ValueError(f"checkpoint {checkpoint} does not exist.")
     if not sidecar.is_file():
-        raise ValueError(
-            f"{checkpoint} has no resume state beside it ({sidecar.name}); it can be played, not resumed."
-        )
+        raise ValueError(f"{checkpoint} has no {sidecar.name} beside it: it can be played, not resumed.")
     try:
         with np.load(sidecar) as state:
-            targets = [state[f"target_{i}"] for i in range(len(agent.target_network.weights))]
-            opt_vars = [state[f"optimizer_{i}"] for i in range(len(agent.optimizer.variables))]
-            progress = json.loads(str(state["progress"]))
-        agent.target_network.set_weights(targets)
-        for variable, value in zip(agent.optimizer.variables, opt_vars):
-            if variable is not agent.optimizer.learning_rate:  # a --learning-rate given now wins
-                variable.assign(value)
-    except Exception as error:
-        raise ValueError(f"cannot resume from {sidecar}: it does not match this network ({error}).") from None
-    return progress
+            arrays = {name: state[name] for name in state.files}
+        return arrays, json.loads(str(arrays.pop("progress")))
+    except Exception:
+        raise ValueError(f"{sidecar} is not a resume state written by this script.") from None
 
 
 def resume_config(checkpoint: str | os.PathLike) -> Config:
     """The configuration a checkpoint was trained with."""
-    sidecar = state_path(Path(checkpoint))
-    if not Path(checkpoint).is_file():
-        raise ValueError(f"checkpoint {checkpoint} does not exist.")
-    if not sidecar.is_file():
-        raise ValueError(
-            f"{checkpoint} has no resume state beside it ({sidecar.name}); it can be played, not resumed."
-        )
+    saved = load_state(checkpoint)[1]["config"]
     try:
-        with np.load(sidecar) as state:
-            saved = json.loads(str(state["progress"]))["config"]
-        saved["hidden_units"] = tuple(saved["hidden_units"])
-        return Config(**saved)
-    except Exception:
-        raise ValueError(f"{sidecar} is not a resume state written by this script.") from None
+        return Config(**{**saved, "hidden_units": tuple(saved["hidden_units"])})
+    except TypeError:
+        raise ValueError(f"{state_path(Path(checkpoint))} holds settings this script does not know.") from None
+
+
+def restore(agent: DQN, checkpoint: str | os.PathLike, env: gym.Env) -> dict:
+    """Load what save_checkpoint wrote into `agent`; return the saved progress record."""
+    arrays, progress = load_state(checkpoint)
+    q_network = load_q_network(checkpoint, env)
+    try:
+        agent.q_network.set_weights(q_network.get_weights())
+        agent.target_network.set_weights([arrays[f"target_{i}"] for i in range(len(agent.target_network.weights))])
+        for i, variable in enumerate(agent.optimizer.variables):
+            if variable is not agent.optimizer.learning_rate:  # a --learning-rate given now wins
+                variable.assign(arrays[f"optimizer_{i}"])
+    except (KeyError, ValueError):
+        raise ValueError(f"cannot resume from {checkpoint}: its saved state does not fit this network.") from None
+    return progress
 
 
 # --------------------------------------------------------------------------------------
@@ -784,9 +768,7 @@ def save_gif(frames: list, path: Path, every: int = 2, scale: float = 0.5) -> in
     fps = 50 / every  # CartPole advances 0.02 s per step: play it in real time
 
     def write(tmp):
-        images[0].save(
-            tmp, format="GIF", save_all=True, append_images=images[1:], duration=1000 / fps, loop=0
-        )
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=1000 / fps, loop=0)
 
     atomic_write(path, write)
     return len(images)
@@ -886,9 +868,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--random", action="store_true", help="play the random agent instead")
     p.add_argument("--env", default="CartPole-v1", help="environment id (default: CartPole-v1)")
     p.add_argument("--episodes", type=int, default=10, help="episodes to play (default: 10)")
-    p.add_argument(
-        "--seed", type=int, default=PLAY_SEED, help=f"seed of the first episode (default: {PLAY_SEED})"
-    )
+    p.add_argument("--seed", type=int, default=PLAY_SEED, help=f"seed of the first episode (default: {PLAY_SEED})")
     p.add_argument("--max-steps", type=int, help="episode step limit, e.g. 5000 to lift CartPole's 500")
     p.add_argument("--gif", metavar="PATH", help="write an animation of the first episode")
     return parser
@@ -896,9 +876,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args) -> Config:
     base = resume_config(args.resume) if args.resume else PRESETS[args.preset]
-    overrides = {
-        f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if getattr(args, f.name) is not None
-    }
+    overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if getattr(args, f.name) is not None}
     if "hidden_units" in overrides:
         overrides["hidden_units"] = tuple(overrides["hidden_units"])
     return dataclasses.replace(base, **overrides)

@@ -151,9 +151,7 @@ def main() -> None:
     print(f"CPUs this process may use: {cpus}; TensorFlow threads: intra 1, inter 1")
 
     sample_us, step_us = sampling_vs_update()
-    print(
-        f"\nsample 64 of 50,000 transitions: {sample_us:.0f} us; one gradient step (batch 64): {step_us:.0f} us"
-    )
+    print(f"\nsample 64 of 50,000 transitions: {sample_us:.0f} us; one gradient step (batch 64): {step_us:.0f} us")
 
     ours = our_loop(30_000)
     theirs = tutorial_loop(args.tutorial_steps)
@@ -176,8 +174,9 @@ def main() -> None:
                 continue
             step, training = int(match.group(2)), float(match.group(3))
             out = Path(tmp) / f"stay{seed}"
-            _, _, rss = run_training(["--seed", str(seed), "--no-early-stop", "--models-dir", str(out),
-                                      "--plots-dir", str(out), "--total-steps", str(step + args.stay_steps)])  # fmt: skip
+            budget = str(step + args.stay_steps)
+            _, _, rss = run_training(["--seed", str(seed), "--no-early-stop", "--total-steps", budget,
+                                      "--models-dir", str(out), "--plots-dir", str(out)])  # fmt: skip
             peak = max(peak, rss)
             later = [r for s, r in evaluations(out / "training_log.csv") if s > step]
             stay = sum(r >= 475 for r in later) / len(later)
@@ -191,9 +190,7 @@ def main() -> None:
             print(f"| {seed} | not solved | | | | |")
         else:
             share, count, lowest = stay
-            print(
-                f"| {seed} | {step:,} | {from_start:.1f} | {training:.1f} | {share:.0%} of {count} | {lowest:.0f} |"
-            )
+            print(f"| {seed} | {step:,} | {from_start:.1f} | {training:.1f} | {share:.0%} of {count} | {lowest:.0f} |")
     solved = [r for r in results if r[1] is not None]
     if solved:
         print(f"| median | {median(r[1] for r in solved):,.0f} | {median(r[2] for r in solved):.1f} | "

@@ -27,9 +27,7 @@ def test_train_writes_checkpoints_best_plot_and_log(tmp_path):
     assert (models / "best.keras").is_file()
     assert (plots / "rewards.png").stat().st_size > 10_000
     rows = read_log(plots)
-    assert {"episode", "env_steps", "return", "epsilon", "loss", "eval_return", "wall_seconds"} <= set(
-        rows[0]
-    )
+    assert {"episode", "env_steps", "return", "epsilon", "loss", "eval_return", "wall_seconds"} <= set(rows[0])
     assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
     assert any(r["eval_return"] for r in rows) and any(not r["eval_return"] for r in rows)
     assert not list(tmp_path.rglob(".*.tmp*")) and not list(tmp_path.rglob(".episode*"))

@@ -35,9 +35,7 @@ def test_the_notebook_runs_top_to_bottom(monkeypatch):
     monkeypatch.setenv("DQN_NOTEBOOK_QUICK", "1")  # a shorter training run than the committed one
     monkeypatch.delenv("DISPLAY", raising=False)
     notebook = nbformat.read(NOTEBOOK, as_version=4)
-    client = NotebookClient(
-        notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}
-    )
+    client = NotebookClient(notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}})
     client.execute()  # raises CellExecutionError on the first cell that fails
     outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
     assert not [o for o in outputs if o.output_type == "error"]

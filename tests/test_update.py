@@ -46,8 +46,16 @@ def weights_equal(a, b) -> bool:
     return all(np.array_equal(x, y) for x, y in zip(a.get_weights(), b.get_weights(), strict=True))
 
 
+def test_a_soft_update_moves_the_target_a_tau_sized_step_towards_the_online_network():
+    agent = make_agent(target_sync_every=1, target_tau=0.25)
+    before = [w.copy() for w in agent.target_network.get_weights()]
+    agent.train(repeat(fixed_batch(), 1))
+    for old, online, new in zip(before, agent.q_network.get_weights(), agent.target_network.get_weights()):
+        np.testing.assert_allclose(new, 0.25 * online + 0.75 * old, rtol=1e-5, atol=1e-7)
+
+
 def test_the_target_network_changes_only_on_sync():
-    agent = make_agent(target_sync_every=5)
+    agent = make_agent(target_sync_every=5, target_tau=1.0)
     initial_target = [w.copy() for w in agent.target_network.get_weights()]
     agent.train(repeat(fixed_batch(), 4))  # gradient steps 1-4: no sync yet
     assert all(np.array_equal(w, v) for w, v in zip(agent.target_network.get_weights(), initial_target))
@@ -59,10 +67,10 @@ def test_the_target_network_changes_only_on_sync():
 
 
 def test_a_checkpoint_restores_weights_target_network_and_optimizer_exactly(tmp_path):
-    agent = make_agent(target_sync_every=7)
+    agent = make_agent(target_sync_every=7, target_tau=1.0)
     agent.train(repeat(fixed_batch(), 10))  # the online network is now 3 steps ahead of its target
     save_checkpoint(tmp_path / "c.keras", agent, {"episode": 4, "env_steps": 80})
-    fresh = make_agent(target_sync_every=7)
+    fresh = make_agent(target_sync_every=7, target_tau=1.0)
     progress = restore(fresh, tmp_path / "c.keras", make_env("CartPole-v1"))
     assert progress == {"episode": 4, "env_steps": 80}
     assert weights_equal(agent.q_network, fresh.q_network)
