@@ -356,7 +356,7 @@ def epsilon_at(config: Config, env_steps: int, episodes: int) -> float:
     if config.epsilon_schedule == "episode":  # the tutorial's: multiply by a factor per episode
         return max(config.epsilon_end, config.epsilon_start * config.epsilon_decay**episodes)
     fraction = min(1.0, env_steps / config.epsilon_decay_steps)
-    return config.epsilon_start + fraction * (config.epsilon_end - config.epsilon_start)
+    return (1.0 - fraction) * config.epsilon_start + fraction * config.epsilon_end
 
 
 def select_actions(greedy: Callable, states: np.ndarray, epsilon: float, n_actions: int, rng) -> np.ndarray:

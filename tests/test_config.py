@@ -1,0 +1,48 @@
+import dataclasses
+import math
+
+import pytest
+
+import dqn_cartpole as dqn
+
+
+def test_the_article_preset_is_the_tutorials_table():
+    a = dqn.PRESETS["article"]
+    assert (a.episodes, a.epsilon_start, a.epsilon_decay, a.epsilon_end) == (1000, 0.4, 0.95, 0.1)
+    assert a.epsilon_schedule == "episode"
+    assert (a.gamma, a.memory_size, a.batch_size, a.learning_starts) == (0.95, 10_000, 16, 160)
+    assert a.hidden_units == (16, 16, 16, 16) and a.loss == "mse" and a.learning_rate == 0.01
+    assert (a.num_envs, a.train_every, a.gradient_steps) == (1, 1, 1)  # a step after every env step
+    assert (a.target_sync_every, a.target_tau) == (1, 1.0)  # no separate target network
+    assert math.isinf(a.max_grad_norm)
+    a.validate()
+
+
+def test_the_article_epsilon_decays_per_episode_to_its_floor():
+    a = dqn.PRESETS["article"]
+    assert dqn.epsilon_at(a, env_steps=10**6, episodes=0) == 0.4
+    assert dqn.epsilon_at(a, env_steps=0, episodes=2) == pytest.approx(0.4 * 0.95**2)
+    assert dqn.epsilon_at(a, env_steps=0, episodes=100) == 0.1
+
+
+def test_the_default_epsilon_falls_linearly_per_step():
+    c = dqn.Config()
+    assert dqn.epsilon_at(c, 0, 0) == c.epsilon_start
+    half = dqn.epsilon_at(c, c.epsilon_decay_steps // 2, 0)
+    assert half == pytest.approx((c.epsilon_start + c.epsilon_end) / 2)
+    assert dqn.epsilon_at(c, 10 * c.epsilon_decay_steps, 0) == c.epsilon_end
+
+
+def test_every_field_has_a_docstring_and_a_flag_of_the_same_name():
+    docs = dqn.field_docs(dqn.Config)
+    names = [f.name for f in dataclasses.fields(dqn.Config)]
+    assert all(docs.get(name) for name in names)
+    help_text = dqn.build_parser()._subparsers._group_actions[0].choices["train"].format_help()
+    assert all("--" + name.replace("_", "-") in help_text for name in names)
+
+
+def test_flags_override_the_preset_and_only_the_flags_given():
+    args = dqn.build_parser().parse_args(["train", "--preset", "article", "--gamma", "0.9", "--hidden-units", "8", "8"])
+    config = dqn.config_from_args(args)
+    assert config.gamma == 0.9 and config.hidden_units == (8, 8)
+    assert dataclasses.replace(config, gamma=0.95, hidden_units=(16,) * 4) == dqn.PRESETS["article"]
