@@ -313,6 +313,13 @@ class DQN:
         self.optimizer.build(self.q_network.trainable_variables)
         self.loss_fn = LOSSES[config.loss]()
         self.greedy_actions = greedy_policy(self.q_network)
+        # Compiled once for any number of batches of any size: a concrete function skips
+        # tf.function's per-call argument matching, which costs more than the network here.
+        obs_shape = observation_space.shape
+        spec = Batch(*(tf.TensorSpec((None, None, *shape), dtype) for shape, dtype in
+                       [(obs_shape, tf.float32), ((), tf.int32), ((), tf.float32), (obs_shape, tf.float32),
+                        ((), tf.float32)]))  # fmt: skip
+        self._train = tf.function(self._train_steps, jit_compile=True).get_concrete_function(spec)
 
     def td_loss(self, batch: Batch):
         """The loss between Q(s, a) of the actions taken and their TD targets."""
@@ -333,14 +340,16 @@ class DQN:
                 target.assign(self.target_tau * online + (1.0 - self.target_tau) * target)
         return loss
 
-    @tf.function(jit_compile=True)
-    def train(self, batches: Batch):
+    def train(self, batches: Batch) -> float:
         """Run one gradient step per mini-batch in `batches` (leading axis) in one XLA call.
 
-        A tf.function call costs hundreds of microseconds here, far more than a gradient
-        step on this small network: compiling many steps into one call amortises that.
+        A call into TensorFlow costs hundreds of microseconds here, more than a gradient
+        step on this small network: doing many steps per call amortises that.
         Returns the mean TD loss over the steps.
         """
+        return float(self._train(Batch(*(tf.constant(field) for field in batches))))
+
+    def _train_steps(self, batches: Batch):
         steps = tf.shape(batches.rewards)[0]
         total = tf.constant(0.0)
         for k in tf.range(steps):
@@ -665,7 +674,7 @@ def train(
 
             if len(memory) >= config.learning_starts and env_steps % config.train_every == 0:
                 batches = memory.sample(config.batch_size, batches=config.gradient_steps)
-                loss = float(agent.train(batches))
+                loss = agent.train(batches)
 
             for episode_return, length in finished:
                 episode += 1
@@ -896,6 +905,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C while playing or starting up: nothing to save
+        return 130
     paths = RunPaths(Path(models_dir), Path(args.plots_dir))
     if result.interrupted is not None:
         name = signal.Signals(result.interrupted).name

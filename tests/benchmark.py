@@ -151,7 +151,10 @@ def main() -> None:
     print(f"CPUs this process may use: {cpus}; TensorFlow threads: intra 1, inter 1")
 
     sample_us, step_us = sampling_vs_update()
-    print(f"\nsample 64 of 50,000 transitions: {sample_us:.0f} us; one gradient step (batch 64): {step_us:.0f} us")
+    print(
+        f"\nsample 64 of 50,000 transitions: {sample_us:.0f} us; one gradient step of the default config "
+        f"(batch {dqn.Config().batch_size}, {dqn.Config().gradient_steps} per call): {step_us:.0f} us"
+    )
 
     ours = our_loop(30_000)
     theirs = tutorial_loop(args.tutorial_steps)

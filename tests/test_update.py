@@ -1,6 +1,7 @@
+import keras
 import numpy as np
 
-from dqn_cartpole import DQN, Batch, Config, make_env, restore, save_checkpoint, td_targets
+from dqn_cartpole import DQN, Batch, Config, make_env, restore, save_checkpoint, td_targets, train
 
 
 def test_td_target_drops_the_bootstrap_only_on_terminal_states():
@@ -78,3 +79,11 @@ def test_a_checkpoint_restores_weights_target_network_and_optimizer_exactly(tmp_
     assert not weights_equal(fresh.q_network, fresh.target_network)
     for saved, restored in zip(agent.optimizer.variables, fresh.optimizer.variables, strict=True):
         np.testing.assert_array_equal(saved.numpy(), restored.numpy())
+
+
+def test_any_env_with_a_flat_box_and_discrete_actions_trains(tmp_path):
+    config = Config(env_id="Acrobot-v1", total_steps=4096, learning_starts=256, eval_every=10**6)
+    result = train(config, tmp_path / "m", tmp_path / "p", progress=False)
+    model = keras.models.load_model(result.last_checkpoint)
+    assert model.input_shape == (None, 6) and model.output_shape == (None, 3)  # Acrobot: 6 numbers, 3 actions
+    assert result.rows and result.rows[-1]["loss"] != ""
