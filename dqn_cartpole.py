@@ -611,6 +611,7 @@ def train(
     threshold = env.spec.reward_threshold
     start = {"episode": 0, "env_steps": 0, "wall_seconds": 0.0, "rows": [], "best_eval": -math.inf,
              "best_episode": None, "checkpoints": []}  # fmt: skip
+    paths.prepare()
     if resume is None:
         clash = paths.existing_run()
         if clash and not overwrite:
@@ -618,12 +619,9 @@ def train(
                 f"{clash[0]} belongs to an earlier run; pass --overwrite to replace that run, "
                 "--resume CHECKPOINT to continue it, or --models-dir/--plots-dir to train elsewhere."
             )
-        paths.prepare()
         for old in clash:  # --overwrite: the earlier run's files go, the shipped checkpoint stays
             old.unlink()
             state_path(old).unlink(missing_ok=True)
-    else:
-        paths.prepare()
 
     rng = seed_everything(config.seed)
     agent = DQN(env.observation_space, env.action_space, config)
@@ -767,8 +765,8 @@ def restore(agent: DQN, checkpoint: str | os.PathLike, env: gym.Env) -> dict:
 # --------------------------------------------------------------------------------------
 # Playing a checkpoint headless (and an optional GIF of the first episode)
 # --------------------------------------------------------------------------------------
-def save_gif(frames: list, path: Path, every: int = 2, scale: float = 0.5) -> int:
-    """Write every `every`-th rgb_array frame, resized by `scale`, as a looping GIF; return its frame count."""
+def save_gif(frames: list, path: Path, every: int = 2, scale: float = 0.5) -> None:
+    """Write every `every`-th rgb_array frame, resized by `scale`, as a looping GIF."""
     from PIL import Image  # Pillow comes with matplotlib
 
     images = [Image.fromarray(f) for f in frames[::every]]
@@ -780,7 +778,6 @@ def save_gif(frames: list, path: Path, every: int = 2, scale: float = 0.5) -> in
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=1000 / fps, loop=0)
 
     atomic_write(path, write)
-    return len(images)
 
 
 def play(
@@ -813,7 +810,8 @@ def play(
         echo(f"episode {i} (seed {s}): return {r:g}")
     echo(f"mean return {np.mean(returns):.1f} over {episodes} episodes")
     if gif:
-        echo(f"wrote {gif} ({save_gif(frames, Path(gif))} frames)")
+        save_gif(frames, Path(gif))
+        echo(f"wrote {gif}: the first episode, {len(frames) - 1} steps")
     return returns
 
 

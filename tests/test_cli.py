@@ -71,8 +71,14 @@ def test_play_writes_a_gif_of_the_first_episode(tmp_path):
     gif = tmp_path / "agent.gif"
     result = run_cli("play", str(SHIPPED), "--episodes", "1", "--gif", str(gif))
     assert result.returncode == 0, result.stderr
-    with Image.open(gif) as image:
-        assert image.n_frames >= 200
+    assert result.stdout.strip().endswith("steps")
+    with Image.open(gif) as image:  # Pillow merges repeated frames, so count time as well as frames
+        durations = []
+        for frame in range(image.n_frames):
+            image.seek(frame)
+            durations.append(image.info["duration"])
+        assert image.n_frames >= 100
+    assert sum(durations) >= 8000  # milliseconds: a 500-step episode played in real time is 10 s
 
 
 def test_the_random_agent_fails_quickly_and_lifting_the_limit_lets_the_trained_one_go_on():

@@ -61,7 +61,7 @@ def one_line_error(argv, capsys) -> str:
         (["train", "--checkpoint-every", "0"], "checkpoint_every must be a positive"),
         (["train", "--learning-rate", "0"], "learning_rate must be positive, got 0.0"),
         (["train", "--learning-rate", "-0.001"], "learning_rate must be positive"),
-        (["train", "--models-dir", "{d}/a_file/models"], "cannot write to folder"),
+        (["train", "--models-dir", "{d}/a_file/models", "--plots-dir", "{d}/ok"], "cannot write to folder"),
         (["train", "--plots-dir", "{d}/a_file/plots", "--models-dir", "{d}/ok"], "cannot write to folder"),
     ],
 )
