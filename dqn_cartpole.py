@@ -832,15 +832,15 @@ def field_docs(cls) -> dict[str, str]:
 def add_config_flags(parser: argparse.ArgumentParser) -> None:
     docs = field_docs(Config)
     for f in dataclasses.fields(Config):
-        flag = "--" + f.name.replace("_", "-")
-        help_text = f"{docs.get(f.name, '')} (default: {getattr(Config(), f.name)})".replace("%", "%%")
+        flags = ["--" + f.name.replace("_", "-")] + (["--env"] if f.name == "env_id" else [])
+        help_text = f"{docs.get(f.name, '').rstrip('.')} (default: {getattr(Config(), f.name)})".replace("%", "%%")
         if f.type == "bool":
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+            parser.add_argument(*flags, action=argparse.BooleanOptionalAction, default=None, help=help_text)
         elif f.name == "hidden_units":
-            parser.add_argument(flag, type=int, nargs="+", default=None, metavar="N", help=help_text)
+            parser.add_argument(*flags, type=int, nargs="+", default=None, metavar="N", help=help_text)
         else:
             kind = {"int": int, "float": float, "str": str}[f.type]
-            parser.add_argument(flag, type=kind, default=None, help=help_text)
+            parser.add_argument(*flags, type=kind, default=None, help=help_text)
 
 
 def build_parser() -> argparse.ArgumentParser:
