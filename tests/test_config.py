@@ -46,3 +46,11 @@ def test_flags_override_the_preset_and_only_the_flags_given():
     config = dqn.config_from_args(args)
     assert config.gamma == 0.9 and config.hidden_units == (8, 8)
     assert dataclasses.replace(config, gamma=0.95, hidden_units=(16,) * 4) == dqn.PRESETS["article"]
+
+
+def test_the_article_preset_trains_with_per_episode_epsilon(tmp_path):
+    config = dataclasses.replace(dqn.PRESETS["article"], total_steps=600, eval_every=10**6)
+    rows = dqn.train(config, tmp_path / "m", tmp_path / "p", progress=False).rows
+    assert len(rows) >= 5 and rows[-1]["loss"] != ""
+    for row in rows:  # epsilon while playing episode e is 0.4 * 0.95 ** (e - 1)
+        assert row["epsilon"] == pytest.approx(max(0.1, 0.4 * 0.95 ** (row["episode"] - 1)), abs=1e-4)
