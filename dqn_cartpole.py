@@ -81,7 +81,7 @@ class Config:
     """Environments stepped side by side, so one network call picks every env's action."""
     hidden_units: tuple[int, ...] = (128, 128)
     """Width of each hidden Dense(relu) layer of the Q-network."""
-    learning_rate: float = 6e-4
+    learning_rate: float = 1e-3
     """Adam learning rate."""
     gamma: float = 0.99
     """Discount factor of future rewards."""
@@ -93,15 +93,15 @@ class Config:
     """Transitions to collect before the first gradient step."""
     train_every: int = 8
     """Environment steps between two calls of the compiled training function."""
-    gradient_steps: int = 8
-    """Gradient steps done inside each call (train_every of both: one per env step)."""
+    gradient_steps: int = 4
+    """Gradient steps done inside each call: gradient_steps / train_every of them per env step."""
     target_sync_every: int = 1
     """Gradient steps between two updates of the target network."""
-    target_tau: float = 0.005
+    target_tau: float = 0.02
     """Each update sets target = tau * online + (1 - tau) * target: 1.0 is a hard copy."""
     loss: str = "huber"
     """TD loss: 'huber' or 'mse'."""
-    max_grad_norm: float = 10.0
+    max_grad_norm: float = 1.0
     """Clip each gradient to this global norm ('inf' disables clipping)."""
     epsilon_schedule: str = "linear"
     """'linear': from epsilon_start to epsilon_end over env steps; 'episode': x epsilon_decay per episode."""
@@ -117,16 +117,18 @@ class Config:
     """Env steps between greedy evaluations (run when an episode ends)."""
     eval_episodes: int = 10
     """Greedy episodes per evaluation, on seeds training never uses."""
+    confirm_episodes: int = 100
+    """Before an early stop, the greedy episodes whose mean must also reach the threshold."""
     checkpoint_every: int = 25
     """Save models/episode_NNNN.keras every this many episodes."""
     early_stop: bool = True
-    """Stop once a greedy evaluation reaches the env's reward threshold (475 for CartPole-v1)."""
+    """Stop once solved: an evaluation, then confirm_episodes more, reach the reward threshold."""
 
     def validate(self) -> None:
         """Raise ValueError, with one sentence, for a setting that cannot work."""
         positive = (
             "episodes total_steps num_envs memory_size batch_size train_every gradient_steps "
-            "target_sync_every epsilon_decay_steps eval_every eval_episodes checkpoint_every"
+            "target_sync_every epsilon_decay_steps eval_every eval_episodes confirm_episodes checkpoint_every"
         )
         for name in positive.split():
             if getattr(self, name) <= 0:
@@ -336,6 +338,10 @@ class DQN:
         # The target network trails the online one (a hard copy every C steps, or with
         # tau < 1 a small step towards it), so the regression target does not jump with
         # every update: the crucial difference from plain Q-learning with a network.
+        # The price is speed: values can only grow as fast as the target follows. Starting
+        # from zero, Q(s) climbs towards 1 / (1 - gamma) at about tau * (1 - gamma) per
+        # gradient step, so tau (or 1 / C) sets how many steps a reward takes to reach
+        # states far from it; CartPole is solved once Q sees the cart drift ~100 steps ahead.
         if self.optimizer.iterations % self.target_sync_every == 0:
             for target, online in zip(self.target_network.weights, self.q_network.weights):
                 target.assign(self.target_tau * online + (1.0 - self.target_tau) * target)
@@ -642,9 +648,13 @@ def train(
     rows, checkpoints = start["rows"], start["checkpoints"]
     best_eval, best_episode = start["best_eval"], start["best_episode"]
     next_eval = (env_steps // config.eval_every + 1) * config.eval_every
-    loss, solved_step = math.nan, None
+    loss, solved_step, stop_now = math.nan, None, False
     eval_seeds = list(range(EVAL_SEED, EVAL_SEED + config.eval_episodes))
     eval_envs = [make_env(config.env_id) for _ in eval_seeds]
+    # "Solved" for CartPole-v1 means a mean of 475 over 100 episodes. Ten evaluation
+    # episodes are a cheap, noisy screen, so an early stop waits for a larger check.
+    confirm_seeds = list(range(EVAL_SEED, EVAL_SEED + config.confirm_episodes))
+    confirm_envs = [make_env(config.env_id) for _ in confirm_seeds] if config.early_stop and threshold else []
     t0 = time.perf_counter() - start["wall_seconds"]
 
     def progress_state(epsilon):
@@ -697,6 +707,14 @@ def train(
                             f"{time.time() - PROCESS_START:.1f} s since start"
                         )
                         sys.stdout.flush()
+                    if confirm_envs and row["eval_return"] >= threshold:
+                        confirmed = float(np.mean(run_episodes(agent.greedy_actions, confirm_envs, confirm_seeds)))
+                        stop_now = confirmed >= threshold
+                        bar.write(f"check over {len(confirm_envs)} greedy episodes: mean return {confirmed:.1f}, "
+                                  + ("stopping" if stop_now else "training on"))  # fmt: skip
+                        if stop_now:  # the model that passed is the one to keep
+                            best_eval, best_episode = row["eval_return"], episode
+                            save_checkpoint(paths.best, agent, progress_state(epsilon))
                 if episode % config.checkpoint_every == 0:
                     checkpoints.append(episode)
                     save_checkpoint(paths.checkpoint(episode), agent, progress_state(epsilon))
@@ -706,9 +724,9 @@ def train(
                 bar.set_postfix(return_=f"{episode_return:.0f}", mean20=f"{np.mean(recent):.0f}",
                                 eps=f"{epsilon:.2f}", steps_s=f"{env_steps / (time.perf_counter() - t0):.0f}",
                                 refresh=False)  # fmt: skip
-                if (config.early_stop and solved_step is not None) or episode >= config.episodes:
+                if stop_now or episode >= config.episodes:
                     break
-            if config.early_stop and solved_step is not None:
+            if stop_now:
                 break
     bar.close()
 
@@ -719,7 +737,7 @@ def train(
     write_log(paths.log, rows)
     fig = plot_rewards(rows, threshold, checkpoints, best_episode)
     atomic_write(paths.plot, fig.savefig)
-    for e in envs + eval_envs:
+    for e in envs + eval_envs + confirm_envs:
         e.close()
     return TrainResult(rows, best_eval, best_episode, solved_step, stop.signal, last_checkpoint)
 

@@ -1,4 +1,4 @@
-"""Benchmark: our training loop against the tutorial's, time to solve, staying solved, memory.
+"""Benchmark: our loop against the tutorial's, time to solve, staying solved, memory, a profile.
 
 Run it on one core, as the README does:
 
@@ -6,7 +6,9 @@ Run it on one core, as the README does:
 
 `taskset -c 0` pins this process and every training run it starts to CPU 0; dqn_cartpole.py
 itself sets TensorFlow's intra- and inter-op thread pools to one thread. Not a test: pytest
-does not collect it, and it takes a few minutes.
+does not collect it, and it takes a few minutes. The profile at the end runs under cProfile,
+which slows Python-level calls (the env steps of evaluation and acting) more than the compiled
+gradient steps: read its shares as upper bounds for the Python parts.
 """
 
 import argparse
@@ -141,6 +143,28 @@ def evaluations(log: Path) -> list[tuple[int, float]]:
         return [(int(r["env_steps"]), float(r["eval_return"])) for r in csv.DictReader(f) if r["eval_return"]]
 
 
+def profile_default_run() -> tuple[float, list[tuple[str, float]]]:
+    """cProfile one default training run (seed 0): seconds in train() and the share of its parts."""
+    import cProfile
+    import pstats
+
+    parts = [("compiled gradient steps (DQN.train)", dqn.DQN.train), ("greedy evaluations (run_episodes)",
+             dqn.run_episodes), ("acting (select_actions)", dqn.select_actions), ("replay sampling",
+             dqn.ReplayMemory.sample), ("replay storing", dqn.ReplayMemory.store), ("checkpoints",
+             dqn.save_checkpoint), ("reward plot", dqn.plot_rewards)]  # fmt: skip
+    profiler = cProfile.Profile()
+    with tempfile.TemporaryDirectory() as tmp:
+        profiler.runcall(dqn.train, dqn.Config(), tmp, tmp, progress=False)
+    stats = pstats.Stats(profiler).stats
+
+    def seconds(function) -> float:  # cumulative time, keyed the way cProfile keys functions
+        code = function.__code__
+        return stats.get((code.co_filename, code.co_firstlineno, code.co_name), (0, 0, 0, 0.0))[3]
+
+    total = seconds(dqn.train)
+    return total, [(label, seconds(function) / total) for label, function in parts]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
@@ -173,9 +197,10 @@ def main() -> None:
             peak = max(peak, rss)
             match = SOLVED.search(stdout)
             if not match:
-                results.append((seed, None, None, None, None))
+                results.append((seed, None, None, None, None, None))
                 continue
             step, training = int(match.group(2)), float(match.group(3))
+            held = float(np.mean(dqn.play(str(out / "best.keras"), episodes=100, echo=lambda line: None)))
             out = Path(tmp) / f"stay{seed}"
             budget = str(step + args.stay_steps)
             _, _, rss = run_training(["--seed", str(seed), "--no-early-stop", "--total-steps", budget,
@@ -183,22 +208,30 @@ def main() -> None:
             peak = max(peak, rss)
             later = [r for s, r in evaluations(out / "training_log.csv") if s > step]
             stay = sum(r >= 475 for r in later) / len(later)
-            results.append((seed, step, from_start, training, (stay, len(later), min(later))))
+            results.append((seed, step, from_start, training, (stay, len(later), min(later)), held))
 
     print(f"\n| seed | env steps to solve | s from process start | s of training | "
-          f"later evaluations >= 475 (next {args.stay_steps:,} steps) | lowest later |")  # fmt: skip
-    print("| ---: | ---: | ---: | ---: | ---: | ---: |")
-    for seed, step, from_start, training, stay in results:
+          f"later evaluations >= 475 (next {args.stay_steps:,} steps) | lowest later | "
+          "best.keras, 100 unseen episodes |")  # fmt: skip
+    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for seed, step, from_start, training, stay, held in results:
         if step is None:
-            print(f"| {seed} | not solved | | | | |")
+            print(f"| {seed} | not solved | | | | | |")
         else:
             share, count, lowest = stay
-            print(f"| {seed} | {step:,} | {from_start:.1f} | {training:.1f} | {share:.0%} of {count} | {lowest:.0f} |")
+            print(f"| {seed} | {step:,} | {from_start:.1f} | {training:.1f} | {share:.0%} of {count} | {lowest:.0f} "
+                  f"| {held:.1f} |")  # fmt: skip
     solved = [r for r in results if r[1] is not None]
     if solved:
         print(f"| median | {median(r[1] for r in solved):,.0f} | {median(r[2] for r in solved):.1f} | "
-              f"{median(r[3] for r in solved):.1f} | {median(r[4][0] for r in solved):.0%} | |")  # fmt: skip
+              f"{median(r[3] for r in solved):.1f} | {median(r[4][0] for r in solved):.0%} | | "
+              f"{median(r[5] for r in solved):.1f} |")  # fmt: skip
     print(f"\nsolved {len(solved)} of {len(results)} seeds; peak resident memory {peak / 1024:.0f} MiB")
+
+    total, shares = profile_default_run()
+    print(f"\ncProfile of one default run (seed 0, early stop): {total:.1f} s in train(), of which")
+    for label, share in shares:
+        print(f"  {share:4.0%}  {label}")
 
 
 if __name__ == "__main__":

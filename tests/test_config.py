@@ -54,3 +54,19 @@ def test_the_article_preset_trains_with_per_episode_epsilon(tmp_path):
     assert len(rows) >= 5 and rows[-1]["loss"] != ""
     for row in rows:  # epsilon while playing episode e is 0.4 * 0.95 ** (e - 1)
         assert row["epsilon"] == pytest.approx(max(0.1, 0.4 * 0.95 ** (row["episode"] - 1)), abs=1e-4)
+
+
+def test_an_early_stop_waits_until_the_larger_check_also_reaches_the_threshold(tmp_path, monkeypatch, capsys):
+    # Scripted greedy returns, one list per call of run_episodes: a 10-episode evaluation
+    # that reaches 475, a 100-episode check that does not (training goes on), then both do.
+    scripted = iter([[500.0] * 3, [400.0] * 100, [100.0] * 3, [490.0] * 3, [480.0] * 100])
+    monkeypatch.setattr(dqn, "run_episodes", lambda policy, envs, seeds, frames=None: next(scripted))
+    config = dqn.Config(total_steps=20_000, learning_starts=256, eval_every=400, eval_episodes=3)
+    result = dqn.train(config, tmp_path / "m", tmp_path / "p", progress=False)
+    evaluated = [row for row in result.rows if row["eval_return"] != ""]
+    assert [row["eval_return"] for row in evaluated] == [500.0, 100.0, 490.0]
+    assert result.rows[-1] is evaluated[-1]  # it stopped right after the check that passed
+    assert result.solved_step == evaluated[0]["env_steps"]  # time to solve: the first evaluation >= 475
+    assert (result.best_eval, result.best_episode) == (490.0, evaluated[-1]["episode"])  # the model that passed
+    out = capsys.readouterr().out
+    assert "mean return 400.0, training on" in out and "mean return 480.0, stopping" in out
