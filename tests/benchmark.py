@@ -12,7 +12,9 @@ gradient steps: read its shares as upper bounds for the Python parts.
 """
 
 import argparse
+import contextlib
 import csv
+import io
 import os
 import random
 import re
@@ -92,8 +94,9 @@ def our_loop(total_steps: int) -> float:
     return (rows[-1]["env_steps"] - warm["env_steps"]) / (rows[-1]["wall_seconds"] - warm["wall_seconds"])
 
 
-def sampling_vs_update() -> tuple[float, float]:
-    """Median microseconds to sample 64 of 50,000 transitions, and of one gradient step."""
+def sampling_vs_update() -> tuple[float, float, float]:
+    """Median microseconds to sample 64 of 50,000 transitions and of one gradient step, and the
+    seconds of the first call of the update, which compiles it."""
     env = dqn.make_env("CartPole-v1")
     config = dqn.Config()
     memory = dqn.ReplayMemory(50_000, 4, seed=0)
@@ -107,13 +110,15 @@ def sampling_vs_update() -> tuple[float, float]:
         times.append(time.perf_counter() - t)
     agent = dqn.DQN(env.observation_space, env.action_space, config)
     batches = memory.sample(config.batch_size, batches=config.gradient_steps)
-    agent.train(batches)  # compile
+    start = time.perf_counter()
+    agent.train(batches)  # the first call compiles
+    compile_s = time.perf_counter() - start
     calls = []
     for _ in range(50):
         t = time.perf_counter()
         agent.train(batches)
         calls.append(time.perf_counter() - t)
-    return median(times) * 1e6, median(calls) / config.gradient_steps * 1e6
+    return median(times) * 1e6, median(calls) / config.gradient_steps * 1e6, compile_s
 
 
 def run_training(args: list[str]) -> tuple[str, float | None, int]:
@@ -153,7 +158,7 @@ def profile_default_run() -> tuple[float, list[tuple[str, float]]]:
              dqn.ReplayMemory.sample), ("replay storing", dqn.ReplayMemory.store), ("checkpoints",
              dqn.save_checkpoint), ("reward plot", dqn.plot_rewards)]  # fmt: skip
     profiler = cProfile.Profile()
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):  # its own lines
         profiler.runcall(dqn.train, dqn.Config(), tmp, tmp, progress=False)
     stats = pstats.Stats(profiler).stats
 
@@ -174,10 +179,11 @@ def main() -> None:
     cpus = sorted(os.sched_getaffinity(0))
     print(f"CPUs this process may use: {cpus}; TensorFlow threads: intra 1, inter 1")
 
-    sample_us, step_us = sampling_vs_update()
+    sample_us, step_us, compile_s = sampling_vs_update()
     print(
         f"\nsample 64 of 50,000 transitions: {sample_us:.0f} us; one gradient step of the default config "
-        f"(batch {dqn.Config().batch_size}, {dqn.Config().gradient_steps} per call): {step_us:.0f} us"
+        f"(batch {dqn.Config().batch_size}, {dqn.Config().gradient_steps} per call): {step_us:.0f} us; "
+        f"the first call, which compiles the update: {compile_s:.1f} s"
     )
 
     ours = our_loop(30_000)
