@@ -654,7 +654,8 @@ def train(
     # "Solved" for CartPole-v1 means a mean of 475 over 100 episodes. Ten evaluation
     # episodes are a cheap, noisy screen, so an early stop waits for a larger check.
     confirm_seeds = list(range(EVAL_SEED, EVAL_SEED + config.confirm_episodes))
-    confirm_envs = [make_env(config.env_id) for _ in confirm_seeds] if config.early_stop and threshold else []
+    checks = config.early_stop and threshold is not None
+    confirm_envs = [make_env(config.env_id) for _ in confirm_seeds] if checks else []
     t0 = time.perf_counter() - start["wall_seconds"]
 
     def progress_state(epsilon):
@@ -712,7 +713,7 @@ def train(
                         stop_now = confirmed >= threshold
                         bar.write(f"check over {len(confirm_envs)} greedy episodes: mean return {confirmed:.1f}, "
                                   + ("stopping" if stop_now else "training on"))  # fmt: skip
-                        if stop_now:  # the model that passed is the one to keep
+                        if stop_now and best_episode != episode:  # passed, though an earlier evaluation scored more
                             best_eval, best_episode = row["eval_return"], episode
                             save_checkpoint(paths.best, agent, progress_state(epsilon))
                 if episode % config.checkpoint_every == 0:
