@@ -83,6 +83,8 @@ class Config:
     """Width of each hidden Dense(relu) layer of the Q-network."""
     learning_rate: float = 1e-3
     """Adam learning rate."""
+    solved_learning_rate: float = 1e-4
+    """Adam learning rate once the greedy policy has passed the confirm check (with --no-early-stop)."""
     gamma: float = 0.99
     """Discount factor of future rewards."""
     memory_size: int = 10_000
@@ -142,8 +144,9 @@ class Config:
             raise ValueError(f"target_tau must lie in (0, 1], got {self.target_tau}.")
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must lie in [0, 1), got {self.gamma}.")
-        if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate must be positive, got {self.learning_rate}.")
+        for name in ("learning_rate", "solved_learning_rate"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
         if not self.max_grad_norm > 0:
             raise ValueError(f"max_grad_norm must be positive (or 'inf'), got {self.max_grad_norm}.")
         if self.batch_size > self.memory_size:
@@ -168,6 +171,7 @@ ARTICLE = Config(
     num_envs=1,
     hidden_units=(16, 16, 16, 16),
     learning_rate=0.01,
+    solved_learning_rate=0.01,
     gamma=0.95,
     memory_size=10_000,
     batch_size=16,
@@ -618,7 +622,7 @@ def train(
     env = make_env(config.env_id)
     threshold = env.spec.reward_threshold
     start = {"episode": 0, "env_steps": 0, "wall_seconds": 0.0, "rows": [], "best_eval": -math.inf,
-             "best_episode": None, "checkpoints": []}  # fmt: skip
+             "best_episode": None, "checkpoints": [], "passed_check": False}  # fmt: skip
     paths.prepare()
     if resume is None:
         clash = paths.existing_run()
@@ -635,6 +639,8 @@ def train(
     agent = DQN(env.observation_space, env.action_space, config)
     if resume is not None:
         start = restore(agent, Path(resume), env)
+        if start.get("passed_check"):
+            agent.optimizer.learning_rate.assign(config.solved_learning_rate)
     memory = ReplayMemory(config.memory_size, env.observation_space.shape[0], seed=[config.seed, start["env_steps"]])
     envs = [env] + [make_env(config.env_id) for _ in range(config.num_envs - 1)]
     states = np.stack([e.reset(seed=config.seed + i + start["env_steps"])[0] for i, e in enumerate(envs)]).astype(
@@ -647,21 +653,22 @@ def train(
     episode, env_steps = start["episode"], start["env_steps"]
     rows, checkpoints = start["rows"], start["checkpoints"]
     best_eval, best_episode = start["best_eval"], start["best_episode"]
+    passed_check = start.get("passed_check", False)
     next_eval = (env_steps // config.eval_every + 1) * config.eval_every
     loss, solved_step, stop_now = math.nan, None, False
     eval_seeds = list(range(EVAL_SEED, EVAL_SEED + config.eval_episodes))
     eval_envs = [make_env(config.env_id) for _ in eval_seeds]
     # "Solved" for CartPole-v1 means a mean of 475 over 100 episodes. Ten evaluation
-    # episodes are a cheap, noisy screen, so an early stop waits for a larger check.
+    # episodes are a cheap, noisy screen, so a larger check follows the first that pass.
     confirm_seeds = list(range(EVAL_SEED, EVAL_SEED + config.confirm_episodes))
-    checks = config.early_stop and threshold is not None
-    confirm_envs = [make_env(config.env_id) for _ in confirm_seeds] if checks else []
+    confirm_envs = [make_env(config.env_id) for _ in confirm_seeds] if threshold is not None else []
     t0 = time.perf_counter() - start["wall_seconds"]
 
     def progress_state(epsilon):
         return {"config": dataclasses.asdict(config), "episode": episode, "env_steps": env_steps,
                 "epsilon": epsilon, "wall_seconds": time.perf_counter() - t0, "rows": rows,
-                "best_eval": best_eval, "best_episode": best_episode, "checkpoints": checkpoints}  # fmt: skip
+                "best_eval": best_eval, "best_episode": best_episode, "checkpoints": checkpoints,
+                "passed_check": passed_check}  # fmt: skip
 
     bar = tqdm(total=config.episodes, initial=episode, disable=not progress, unit="ep", dynamic_ncols=True)
     stop = StopRequest()
@@ -708,12 +715,21 @@ def train(
                             f"{time.time() - PROCESS_START:.1f} s since start"
                         )
                         sys.stdout.flush()
-                    if confirm_envs and row["eval_return"] >= threshold:
+                    if confirm_envs and row["eval_return"] >= threshold and not passed_check:
                         confirmed = float(np.mean(run_episodes(agent.greedy_actions, confirm_envs, confirm_seeds)))
-                        stop_now = confirmed >= threshold
-                        bar.write(f"check over {len(confirm_envs)} greedy episodes: mean return {confirmed:.1f}, "
-                                  + ("stopping" if stop_now else "training on"))  # fmt: skip
-                        if stop_now and best_episode != episode:  # passed, though an earlier evaluation scored more
+                        passed_check = confirmed >= threshold
+                        stop_now = passed_check and config.early_stop
+                        if passed_check and not config.early_stop:
+                            # A DQN that trains on at full speed tends to unlearn a policy that works
+                            # (in one collapsed run its Q-values had drifted from 100, what a pole that
+                            # never falls is worth at gamma 0.99, to over 200). A smaller learning rate
+                            # refines the policy without undoing it: README, "Staying solved".
+                            agent.optimizer.learning_rate.assign(config.solved_learning_rate)
+                        verdict = "stopping" if stop_now else "training on"
+                        if passed_check and not stop_now:
+                            verdict += f" with learning rate {config.solved_learning_rate:g}"
+                        bar.write(f"check over {len(confirm_envs)} greedy episodes: mean return {confirmed:.1f}, {verdict}")
+                        if passed_check and best_episode != episode:  # passed, though an earlier evaluation scored more
                             best_eval, best_episode = row["eval_return"], episode
                             save_checkpoint(paths.best, agent, progress_state(epsilon))
                 if episode % config.checkpoint_every == 0:
