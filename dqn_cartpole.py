@@ -84,7 +84,7 @@ class Config:
     learning_rate: float = 1e-3
     """Adam learning rate."""
     solved_learning_rate: float = 1e-4
-    """Adam learning rate once the greedy policy has passed the confirm check (with --no-early-stop)."""
+    """With --no-early-stop: the learning rate from the first passed confirm check on."""
     gamma: float = 0.99
     """Discount factor of future rewards."""
     memory_size: int = 10_000
@@ -101,6 +101,8 @@ class Config:
     """Gradient steps between two updates of the target network."""
     target_tau: float = 0.02
     """Each update sets target = tau * online + (1 - tau) * target: 1.0 is a hard copy."""
+    solved_target_tau: float = 0.002
+    """With --no-early-stop: target_tau from the first passed confirm check on."""
     loss: str = "huber"
     """TD loss: 'huber' or 'mse'."""
     max_grad_norm: float = 1.0
@@ -140,8 +142,9 @@ class Config:
         for name in ("epsilon_start", "epsilon_end", "epsilon_decay"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}.")
-        if not 0.0 < self.target_tau <= 1.0:
-            raise ValueError(f"target_tau must lie in (0, 1], got {self.target_tau}.")
+        for name in ("target_tau", "solved_target_tau"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must lie in (0, 1], got {getattr(self, name)}.")
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must lie in [0, 1), got {self.gamma}.")
         for name in ("learning_rate", "solved_learning_rate"):
@@ -180,6 +183,7 @@ ARTICLE = Config(
     gradient_steps=1,
     target_sync_every=1,
     target_tau=1.0,
+    solved_target_tau=1.0,
     loss="mse",
     max_grad_norm=math.inf,
     epsilon_schedule="episode",
@@ -311,7 +315,7 @@ class DQN:
     def __init__(self, observation_space, action_space, config: Config):
         self.gamma = config.gamma
         self.target_sync_every = config.target_sync_every
-        self.target_tau = config.target_tau
+        self.target_tau = tf.Variable(config.target_tau, trainable=False)  # a variable: slow_down changes it
         self.q_network = build_q_network(observation_space, action_space, config.hidden_units)
         self.target_network = build_q_network(observation_space, action_space, config.hidden_units)
         self.target_network.set_weights(self.q_network.get_weights())
@@ -359,6 +363,11 @@ class DQN:
         Returns the mean TD loss over the steps.
         """
         return float(self._train(Batch(*(tf.constant(field) for field in batches))))
+
+    def slow_down(self, learning_rate: float, target_tau: float) -> None:
+        """Take smaller steps from now on: a new learning rate and target_tau, no recompiling."""
+        self.optimizer.learning_rate.assign(learning_rate)
+        self.target_tau.assign(target_tau)
 
     def _train_steps(self, batches: Batch):
         steps = tf.shape(batches.rewards)[0]
@@ -640,7 +649,7 @@ def train(
     if resume is not None:
         start = restore(agent, Path(resume), env)
         if start.get("passed_check"):
-            agent.optimizer.learning_rate.assign(config.solved_learning_rate)
+            agent.slow_down(config.solved_learning_rate, config.solved_target_tau)
     memory = ReplayMemory(config.memory_size, env.observation_space.shape[0], seed=[config.seed, start["env_steps"]])
     envs = [env] + [make_env(config.env_id) for _ in range(config.num_envs - 1)]
     states = np.stack([e.reset(seed=config.seed + i + start["env_steps"])[0] for i, e in enumerate(envs)]).astype(
@@ -719,16 +728,17 @@ def train(
                         confirmed = float(np.mean(run_episodes(agent.greedy_actions, confirm_envs, confirm_seeds)))
                         passed_check = confirmed >= threshold
                         stop_now = passed_check and config.early_stop
-                        if passed_check and not config.early_stop:
-                            # A DQN that trains on at full speed tends to unlearn a policy that works
-                            # (in one collapsed run its Q-values had drifted from 100, what a pole that
-                            # never falls is worth at gamma 0.99, to over 200). A smaller learning rate
-                            # refines the policy without undoing it: README, "Staying solved".
-                            agent.optimizer.learning_rate.assign(config.solved_learning_rate)
                         verdict = "stopping" if stop_now else "training on"
                         if passed_check and not stop_now:
-                            verdict += f" with learning rate {config.solved_learning_rate:g}"
-                        bar.write(f"check over {len(confirm_envs)} greedy episodes: mean return {confirmed:.1f}, {verdict}")
+                            # A DQN that trains on at full speed tends to unlearn a policy that works
+                            # (in one collapsed run its Q-values had drifted from 100, what a pole that
+                            # never falls is worth at gamma 0.99, to over 200). Smaller steps refine the
+                            # policy without undoing it: README, "Staying solved".
+                            agent.slow_down(config.solved_learning_rate, config.solved_target_tau)
+                            verdict += (f" with learning rate {config.solved_learning_rate:g}, "
+                                        f"target tau {config.solved_target_tau:g}")  # fmt: skip
+                        bar.write(f"check over {len(confirm_envs)} greedy episodes: mean return {confirmed:.1f}, "
+                                  + verdict)  # fmt: skip
                         if passed_check and best_episode != episode:  # passed, though an earlier evaluation scored more
                             best_eval, best_episode = row["eval_return"], episode
                             save_checkpoint(paths.best, agent, progress_state(epsilon))

@@ -73,21 +73,23 @@ def test_an_early_stop_waits_until_the_larger_check_also_reaches_the_threshold(t
     assert "mean return 400.0, training on" in out and "mean return 480.0, stopping" in out
 
 
-def test_training_on_after_the_check_passes_lowers_the_learning_rate_once_and_a_resume_keeps_it(tmp_path, monkeypatch):
-    agents, calls = [], []  # calls: (episodes played, the learning rate at that moment)
+def test_training_on_after_the_check_passes_slows_the_learner_once_and_a_resume_keeps_it(tmp_path, monkeypatch):
+    agents, calls = [], []  # calls: (episodes played, the learning rate and target tau at that moment)
     make_agent = dqn.DQN
     monkeypatch.setattr(dqn, "DQN", lambda *args: agents.append(make_agent(*args)) or agents[-1])
     scripted = iter([[500.0] * 3, [400.0] * 100, [500.0] * 3, [480.0] * 100])  # a check fails, then one passes
 
     def run_episodes(policy, envs, seeds, frames=None):
-        calls.append((len(envs), agents[-1].optimizer.learning_rate.numpy()))  # a float32
+        agent = agents[-1]
+        calls.append((len(envs), (agent.optimizer.learning_rate.numpy(), agent.target_tau.numpy())))  # float32s
         return next(scripted, [500.0] * len(envs))
 
     monkeypatch.setattr(dqn, "run_episodes", run_episodes)
     config = dqn.Config(total_steps=4000, learning_starts=256, eval_every=400, eval_episodes=3,
                         checkpoint_every=5, early_stop=False)  # fmt: skip
     result = dqn.train(config, tmp_path / "m", tmp_path / "p", progress=False)
-    fast, slow = np.float32(config.learning_rate), np.float32(config.solved_learning_rate)
+    fast = (np.float32(config.learning_rate), np.float32(config.target_tau))
+    slow = (np.float32(config.solved_learning_rate), np.float32(config.solved_target_tau))
     assert calls[:5] == [(3, fast), (100, fast), (3, fast), (100, fast), (3, slow)]
     assert len(calls) > 6 and all(call == (3, slow) for call in calls[5:])  # it trained on: no more checks, rate low
 
