@@ -122,7 +122,7 @@ class Config:
     eval_episodes: int = 10
     """Greedy episodes per evaluation, on seeds training never uses."""
     confirm_episodes: int = 100
-    """Before an early stop, the greedy episodes whose mean must also reach the threshold."""
+    """Greedy episodes of the check that must also reach the threshold, to stop early or slow down."""
     checkpoint_every: int = 25
     """Save models/episode_NNNN.keras every this many episodes."""
     early_stop: bool = True
