@@ -648,8 +648,6 @@ def train(
     agent = DQN(env.observation_space, env.action_space, config)
     if resume is not None:
         start = restore(agent, Path(resume), env)
-        if start.get("passed_check"):
-            agent.slow_down(config.solved_learning_rate, config.solved_target_tau)
     memory = ReplayMemory(config.memory_size, env.observation_space.shape[0], seed=[config.seed, start["env_steps"]])
     envs = [env] + [make_env(config.env_id) for _ in range(config.num_envs - 1)]
     states = np.stack([e.reset(seed=config.seed + i + start["env_steps"])[0] for i, e in enumerate(envs)]).astype(
@@ -662,7 +660,9 @@ def train(
     episode, env_steps = start["episode"], start["env_steps"]
     rows, checkpoints = start["rows"], start["checkpoints"]
     best_eval, best_episode = start["best_eval"], start["best_episode"]
-    passed_check = start.get("passed_check", False)
+    passed_check = start.get("passed_check", False)  # absent from checkpoints of older versions
+    if passed_check:  # resuming a run that had passed: it goes on with the smaller steps
+        agent.slow_down(config.solved_learning_rate, config.solved_target_tau)
     next_eval = (env_steps // config.eval_every + 1) * config.eval_every
     loss, solved_step, stop_now = math.nan, None, False
     eval_seeds = list(range(EVAL_SEED, EVAL_SEED + config.eval_episodes))
