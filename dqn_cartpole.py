@@ -429,7 +429,8 @@ def greedy_policy(q_network: keras.Model) -> Callable[[np.ndarray], np.ndarray]:
     act = tf.function(lambda s: tf.argmax(q_network(s), axis=-1, output_type=tf.int32), jit_compile=True)
     # This call runs once per environment step, where overhead costs more than the network:
     # a concrete function skips tf.function's per-call argument matching, and XLA fuses the
-    # layers into a few kernels (about half the time of the plain graph here).
+    # layers into a few kernels (a little faster per call than the plain graph here, at the
+    # price of about 0.1 s of compiling for each new batch size).
     act = act.get_concrete_function(states)
     return lambda batch: act(tf.constant(batch, tf.float32)).numpy()
 
