@@ -330,7 +330,8 @@ class DQN:
         spec = Batch(*(tf.TensorSpec((None, None, *shape), dtype) for shape, dtype in
                        [(obs_shape, tf.float32), ((), tf.int32), ((), tf.float32), (obs_shape, tf.float32),
                         ((), tf.float32)]))  # fmt: skip
-        self._train = tf.function(self._train_steps, jit_compile=True).get_concrete_function(spec)
+        states = tf.TensorSpec((None, *obs_shape), tf.float32)
+        self._train = tf.function(self._train_steps, jit_compile=True).get_concrete_function(spec, states)
 
     def td_loss(self, batch: Batch):
         """The loss between Q(s, a) of the actions taken and their TD targets."""
@@ -361,26 +362,29 @@ class DQN:
             target.assign(tau * online + (1.0 - tau) * target)
         return loss
 
-    def train(self, batches: Batch) -> float:
+    def train(self, batches: Batch, states: np.ndarray) -> tuple[float, np.ndarray]:
         """Run one gradient step per mini-batch in `batches` (leading axis) in one XLA call.
 
         A call into TensorFlow costs hundreds of microseconds here, more than a gradient
-        step on this small network: doing many steps per call amortises that.
-        Returns the mean TD loss over the steps.
+        step on this small network: doing many steps per call amortises that. For the same
+        reason the call also returns the greedy actions for `states` under the updated
+        network: the training loop passes the states its envs are in, so its next step
+        needs no call of its own. Returns the mean TD loss over the steps and those actions.
         """
-        return float(self._train(Batch(*(tf.constant(field) for field in batches))))
+        loss, actions = self._train(Batch(*(tf.constant(field) for field in batches)), tf.constant(states, tf.float32))
+        return float(loss), actions.numpy()
 
     def slow_down(self, learning_rate: float, target_tau: float) -> None:
         """Take smaller steps from now on: a new learning rate and target_tau, no recompiling."""
         self.optimizer.learning_rate.assign(learning_rate)
         self.target_tau.assign(target_tau)
 
-    def _train_steps(self, batches: Batch):
+    def _train_steps(self, batches: Batch, states):
         steps = tf.shape(batches.rewards)[0]
         total = tf.constant(0.0)
         for k in tf.range(steps):
             total += self._gradient_step(Batch(*(field[k] for field in batches)))
-        return total / tf.cast(steps, tf.float32)
+        return total / tf.cast(steps, tf.float32), argmax_actions(self.q_network, states)
 
 
 # --------------------------------------------------------------------------------------
@@ -429,10 +433,15 @@ def run_episodes(policy: Callable, envs: list[gym.Env], seeds: list[int], frames
     return returns.tolist()
 
 
+def argmax_actions(q_network: keras.Model, states):
+    """The greedy action argmax_a Q(s, a) of each state in a batch, as TensorFlow ops."""
+    return tf.argmax(q_network(states), axis=-1, output_type=tf.int32)
+
+
 def greedy_policy(q_network: keras.Model) -> Callable[[np.ndarray], np.ndarray]:
     """argmax_a Q(s, a) for a batch of states, as one compiled call for the whole batch."""
     states = tf.TensorSpec((None, *q_network.input_shape[1:]), tf.float32)
-    act = tf.function(lambda s: tf.argmax(q_network(s), axis=-1, output_type=tf.int32), jit_compile=True)
+    act = tf.function(lambda s: argmax_actions(q_network, s), jit_compile=True)
     # This call runs once per environment step, where overhead costs more than the network:
     # a concrete function skips tf.function's per-call argument matching, and XLA fuses the
     # layers into a few kernels (a little faster per call than the plain graph here, at the
@@ -671,7 +680,7 @@ def train(
     if passed_check:  # resuming a run that had passed: it goes on with the smaller steps
         agent.slow_down(config.solved_learning_rate, config.solved_target_tau)
     next_eval = (env_steps // config.eval_every + 1) * config.eval_every
-    loss, solved_step, stop_now = math.nan, None, False
+    loss, solved_step, stop_now, next_greedy = math.nan, None, False, None
     eval_seeds = list(range(EVAL_SEED, EVAL_SEED + config.eval_episodes))
     eval_envs = [make_env(config.env_id) for _ in eval_seeds]
     # "Solved" for CartPole-v1 means a mean of 475 over 100 episodes. Ten evaluation
@@ -691,7 +700,9 @@ def train(
     with stop.installed():
         while episode < config.episodes and env_steps < config.total_steps and stop.signal is None:
             epsilon = epsilon_at(config, env_steps, episode)
-            actions = select_actions(agent.greedy_actions, states, epsilon, n_actions, rng)
+            # The last train call, if it came right before, already worked out the greedy actions.
+            greedy = agent.greedy_actions if next_greedy is None else lambda _: next_greedy  # noqa: B023 (used at once)
+            actions = select_actions(greedy, states, epsilon, n_actions, rng)
             finished = []
             for i, e in enumerate(envs):
                 next_state, reward, terminated, truncated, _ = e.step(int(actions[i]))
@@ -705,10 +716,11 @@ def train(
                     next_state, _ = e.reset()
                 states[i] = next_state
             env_steps += config.num_envs
+            next_greedy = None  # the actions of the states before this step are stale now
 
             if len(memory) >= config.learning_starts and env_steps % config.train_every == 0:
                 batches = memory.sample(config.batch_size, batches=config.gradient_steps)
-                loss = agent.train(batches)
+                loss, next_greedy = agent.train(batches, states)
 
             for episode_return, length in finished:
                 episode += 1

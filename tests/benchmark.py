@@ -111,12 +111,12 @@ def sampling_vs_update() -> tuple[float, float, float]:
     agent = dqn.DQN(env.observation_space, env.action_space, config)
     batches = memory.sample(config.batch_size, batches=config.gradient_steps)
     start = time.perf_counter()
-    agent.train(batches)  # the first call compiles
+    agent.train(batches, batches.states[0, : config.num_envs])  # the first call compiles
     compile_s = time.perf_counter() - start
     calls = []
     for _ in range(50):
         t = time.perf_counter()
-        agent.train(batches)
+        agent.train(batches, batches.states[0, : config.num_envs])
         calls.append(time.perf_counter() - t)
     return median(times) * 1e6, median(calls) / config.gradient_steps * 1e6, compile_s
 

@@ -34,13 +34,28 @@ def repeat(batch: Batch, times: int) -> Batch:
     return Batch(*(np.stack([field] * times) for field in batch))
 
 
+def train_on(agent: DQN, batch: Batch, steps: int) -> None:
+    """`steps` gradient steps on the same batch, in one call."""
+    agent.train(repeat(batch, steps), batch.states)
+
+
 def test_the_train_step_lowers_the_td_loss_on_a_fixed_batch():
     agent = make_agent(target_sync_every=10_000)
     batch = fixed_batch()
     before = float(agent.td_loss(batch))
-    agent.train(repeat(batch, 20))
+    train_on(agent, batch, 20)
     after = float(agent.td_loss(batch))
     assert after < 0.8 * before
+
+
+def test_a_train_call_returns_the_greedy_actions_of_the_network_it_updated():
+    agent = make_agent(target_sync_every=10_000)
+    batch = fixed_batch()
+    before = agent.greedy_actions(batch.states)
+    _, actions = agent.train(repeat(batch, 20), batch.states)
+    after = agent.greedy_actions(batch.states)
+    assert (before != after).any()  # the update changed some greedy actions...
+    np.testing.assert_array_equal(actions, after)  # ...and the call returned the new ones
 
 
 def weights_equal(a, b) -> bool:
@@ -50,7 +65,7 @@ def weights_equal(a, b) -> bool:
 def test_a_soft_update_moves_the_target_a_tau_sized_step_towards_the_online_network():
     agent = make_agent(target_sync_every=1, target_tau=0.25)
     before = [w.copy() for w in agent.target_network.get_weights()]
-    agent.train(repeat(fixed_batch(), 1))
+    train_on(agent, fixed_batch(), 1)
     for old, online, new in zip(before, agent.q_network.get_weights(), agent.target_network.get_weights()):
         np.testing.assert_allclose(new, 0.25 * online + 0.75 * old, rtol=1e-5, atol=1e-7)
 
@@ -58,18 +73,18 @@ def test_a_soft_update_moves_the_target_a_tau_sized_step_towards_the_online_netw
 def test_the_target_network_changes_only_on_sync():
     agent = make_agent(target_sync_every=5, target_tau=1.0)
     initial_target = [w.copy() for w in agent.target_network.get_weights()]
-    agent.train(repeat(fixed_batch(), 4))  # gradient steps 1-4: no sync yet
+    train_on(agent, fixed_batch(), 4)  # gradient steps 1-4: no sync yet
     assert all(np.array_equal(w, v) for w, v in zip(agent.target_network.get_weights(), initial_target))
     assert not weights_equal(agent.q_network, agent.target_network)
-    agent.train(repeat(fixed_batch(), 1))  # step 5: hard copy
+    train_on(agent, fixed_batch(), 1)  # step 5: hard copy
     assert weights_equal(agent.q_network, agent.target_network)
-    agent.train(repeat(fixed_batch(), 2))  # steps 6-7: the online network moves on alone
+    train_on(agent, fixed_batch(), 2)  # steps 6-7: the online network moves on alone
     assert not weights_equal(agent.q_network, agent.target_network)
 
 
 def test_a_checkpoint_restores_weights_target_network_and_optimizer_exactly(tmp_path):
     agent = make_agent(target_sync_every=7, target_tau=1.0)
-    agent.train(repeat(fixed_batch(), 10))  # the online network is now 3 steps ahead of its target
+    train_on(agent, fixed_batch(), 10)  # the online network is now 3 steps ahead of its target
     save_checkpoint(tmp_path / "c.keras", agent, {"episode": 4, "env_steps": 80})
     fresh = make_agent(target_sync_every=7, target_tau=1.0)
     progress = restore(fresh, tmp_path / "c.keras", make_env("CartPole-v1"))
