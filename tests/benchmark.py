@@ -114,7 +114,7 @@ def sampling_vs_update() -> tuple[float, float, float]:
     agent.train(batches, batches.states[0, : config.num_envs])  # the first call compiles
     compile_s = time.perf_counter() - start
     calls = []
-    for _ in range(50):
+    for _ in range(200):
         t = time.perf_counter()
         agent.train(batches, batches.states[0, : config.num_envs])
         calls.append(time.perf_counter() - t)
@@ -153,10 +153,15 @@ def profile_default_run() -> tuple[float, list[tuple[str, float]]]:
     import cProfile
     import pstats
 
-    parts = [("compiled gradient steps (DQN.train)", dqn.DQN.train), ("greedy evaluations (run_episodes)",
-             dqn.run_episodes), ("acting (select_actions)", dqn.select_actions), ("replay sampling",
-             dqn.ReplayMemory.sample), ("replay storing", dqn.ReplayMemory.store), ("checkpoints",
-             dqn.save_checkpoint), ("reward plot", dqn.plot_rewards)]  # fmt: skip
+    parts = [
+        ("compiled gradient steps, and the next step's greedy actions (DQN.train)", dqn.DQN.train),
+        ("greedy evaluations (run_episodes)", dqn.run_episodes),
+        ("acting (select_actions)", dqn.select_actions),
+        ("replay sampling", dqn.ReplayMemory.sample),
+        ("replay storing", dqn.ReplayMemory.store),
+        ("checkpoints", dqn.save_checkpoint),
+        ("reward plot", dqn.plot_rewards),
+    ]
     profiler = cProfile.Profile()
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):  # its own lines
         profiler.runcall(dqn.train, dqn.Config(), tmp, tmp, progress=False)
