@@ -442,7 +442,8 @@ def greedy_policy(q_network: keras.Model) -> Callable[[np.ndarray], np.ndarray]:
     """argmax_a Q(s, a) for a batch of states, as one compiled call for the whole batch."""
     states = tf.TensorSpec((None, *q_network.input_shape[1:]), tf.float32)
     act = tf.function(lambda s: argmax_actions(q_network, s), jit_compile=True)
-    # This call runs once per environment step, where overhead costs more than the network:
+    # This call runs once per step of every evaluation and played episode (in training, the
+    # train call mostly supplies the actions), where overhead costs more than the network:
     # a concrete function skips tf.function's per-call argument matching, and XLA fuses the
     # layers into a few kernels (a little faster per call than the plain graph here, at the
     # price of about 0.1 s of compiling for each new batch size).
