@@ -180,6 +180,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--stay-steps", type=int, default=30_000)
     parser.add_argument("--tutorial-steps", type=int, default=60)
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs per seed; their median is reported")
     args = parser.parse_args()
     cpus = sorted(os.sched_getaffinity(0))
     print(f"CPUs this process may use: {cpus}; TensorFlow threads: intra 1, inter 1")
@@ -202,15 +203,25 @@ def main() -> None:
     results, peak = [], 0
     with tempfile.TemporaryDirectory() as tmp:
         for seed in args.seeds:
-            out = Path(tmp) / f"solve{seed}"
-            stdout, from_start, rss = run_training(["--seed", str(seed), "--models-dir", str(out),
-                                                    "--plots-dir", str(out)])  # fmt: skip
-            peak = max(peak, rss)
-            match = SOLVED.search(stdout)
-            if not match:
+            # This machine's timings wander by a second or more from run to run: time each
+            # seed several times and keep the medians. A seed must take the same steps each time.
+            runs = []
+            for repeat in range(args.repeats):
+                out = Path(tmp) / f"solve{seed}_{repeat}"
+                stdout, from_start, rss = run_training(["--seed", str(seed), "--models-dir", str(out),
+                                                        "--plots-dir", str(out)])  # fmt: skip
+                peak = max(peak, rss)
+                runs.append((SOLVED.search(stdout), from_start))
+            steps = {int(match.group(2)) if match else None for match, _ in runs}
+            if len(steps) > 1:
+                raise SystemExit(f"seed {seed} solved at different env steps in repeated runs: {steps}")
+            step = steps.pop()
+            if step is None:
                 results.append((seed, None, None, None, None, None))
                 continue
-            step, training = int(match.group(2)), float(match.group(3))
+            from_start = median(seconds for _, seconds in runs)
+            training = median(float(match.group(3)) for match, _ in runs)
+            out = Path(tmp) / f"solve{seed}_0"
             held = float(np.mean(dqn.play(str(out / "best.keras"), episodes=100, echo=lambda line: None)))
             out = Path(tmp) / f"stay{seed}"
             budget = str(step + args.stay_steps)
@@ -237,7 +248,8 @@ def main() -> None:
         print(f"| median | {median(r[1] for r in solved):,.0f} | {median(r[2] for r in solved):.1f} | "
               f"{median(r[3] for r in solved):.1f} | {median(r[4][0] for r in solved):.0%} | | "
               f"{median(r[5] for r in solved):.1f} |")  # fmt: skip
-    print(f"\nsolved {len(solved)} of {len(results)} seeds; peak resident memory {peak / 1024:.0f} MiB")
+    print(f"\nseconds: the median of {args.repeats} runs of each seed, which took the same env steps every time")
+    print(f"solved {len(solved)} of {len(results)} seeds; peak resident memory {peak / 1024:.0f} MiB")
 
     total, shares = profile_default_run()
     print(f"\ncProfile of one default run (seed 0, early stop): {total:.1f} s in train(), of which")
