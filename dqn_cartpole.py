@@ -752,8 +752,8 @@ def train(
                         if passed_check and not stop_now:
                             # A DQN that trains on at full speed tends to unlearn a policy that works
                             # (in one collapsed run its Q-values had drifted from 100, what a pole that
-                            # never falls is worth at gamma 0.99, to over 200). Smaller steps refine the
-                            # policy without undoing it: README, "Staying solved".
+                            # never falls is worth at gamma 0.99, to over 200). With smaller steps a solved
+                            # policy survives far more often, though not always: README, "Staying solved".
                             agent.slow_down(config.solved_learning_rate, config.solved_target_tau)
                             verdict += (f" with learning rate {config.solved_learning_rate:g}, "
                                         f"target tau {config.solved_target_tau:g}")  # fmt: skip
