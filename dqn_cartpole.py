@@ -1,80 +1,69 @@
 """Deep Q-learning (DQN) on Gymnasium's CartPole-v1 with TensorFlow/Keras, in one file.
 
     python dqn_cartpole.py train                      # train, checkpoint, plot (seconds)
+    python dqn_cartpole.py train --preset article     # the tutorial's own hyperparameters
     python dqn_cartpole.py play models/cartpole_dqn.keras
     python dqn_cartpole.py play --random              # the random agent, for comparison
 
-Read it top to bottom: configuration, environment, replay memory, Q-network, the update,
-epsilon-greedy acting, evaluation, the training loop, saving, playing, and the command line.
+Part 1, the algorithm in the tutorial's order, stands on its own: `train(new_run(Config()))`.
+Part 2 is what surrounds it: evaluation, checkpoints, resume, the log and plot, play, the CLI.
 """
 
 from __future__ import annotations
 
+import argparse
+import ast
+import contextlib
+import csv
+import dataclasses
+import inspect
+import json
+import math
+import os
+import signal
+import sys
 import time
+import zipfile
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
 
-PROCESS_START = time.time()  # before the heavy imports, so start-up time can be reported
+import gymnasium as gym
+import numpy as np
+from tqdm.auto import tqdm  # the notebook widget in Jupyter, a text bar in a shell
 
-import argparse  # noqa: E402
-import ast  # noqa: E402
-import contextlib  # noqa: E402
-import csv  # noqa: E402
-import dataclasses  # noqa: E402
-import inspect  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import os  # noqa: E402
-import signal  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import zipfile  # noqa: E402
-from collections import deque  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import NamedTuple  # noqa: E402
-
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
-
-
-@contextlib.contextmanager
-def _quiet_stderr():
-    """Silence file descriptor 2: TensorFlow 2.21's C++ start-up log ignores TF_CPP_MIN_LOG_LEVEL."""
-    sys.stderr.flush()
-    saved = os.dup(2)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 2)
-    try:
-        yield
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        os.close(devnull)
-
-
+# Start-up plumbing, not the algorithm: TensorFlow prints C++ notes to stderr as it loads, whatever
+# TF_CPP_MIN_LOG_LEVEL says (which silences its later ones), so it loads with stderr on /dev/null.
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-with _quiet_stderr():
-    import keras  # noqa: E402
-    import tensorflow as tf  # noqa: E402
-    from keras import layers  # noqa: E402
-
-# The network is tiny: extra threads only add synchronisation cost, and one thread keeps
-# every run bit-for-bit reproducible on the CPU.
+_stderr, _devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+os.dup2(_devnull, 2)
+try:
+    import keras
+    import tensorflow as tf
+    from keras import layers
+finally:
+    os.dup2(_stderr, 2)
+    os.close(_stderr)
+    os.close(_devnull)
+# One thread per pool: the network is tiny, and a run repeats bit for bit.
 tf.config.threading.set_intra_op_parallelism_threads(1)
 tf.config.threading.set_inter_op_parallelism_threads(1)
 
 
-# --------------------------------------------------------------------------------------
-# Configuration: every hyperparameter in one place; each field is also a CLI flag.
-# --------------------------------------------------------------------------------------
+# ======================================================================================
+# Part 1: the algorithm, in the tutorial's order.
+
+
+# 1. Configuration: every hyperparameter, each also a command-line flag of the same name.
 @dataclass
 class Config:
     env_id: str = "CartPole-v1"
     """Gymnasium environment id (needs a 1-D Box observation and Discrete actions)."""
     seed: int = 0
-    """Seed for Python, NumPy, TensorFlow and the environments."""
+    """One seed from which every random stream of the run is derived."""
     episodes: int = 1000
-    """Most training episodes; training also stops at total_steps or once solved."""
+    """Most training episodes; training also stops at total_steps, or once solved."""
     total_steps: int = 100_000
     """Most environment steps, counted over all parallel environments."""
     num_envs: int = 8
@@ -82,134 +71,352 @@ class Config:
     hidden_units: tuple[int, ...] = (128, 128)
     """Width of each hidden Dense(relu) layer of the Q-network."""
     learning_rate: float = 1e-3
-    """Adam learning rate."""
-    solved_learning_rate: float = 1e-4
-    """With --no-early-stop: the learning rate from the first passed confirm check on."""
+    """Adam's learning rate: the tutorial's alpha."""
     gamma: float = 0.99
     """Discount factor of future rewards."""
     memory_size: int = 10_000
-    """Replay memory capacity; the oldest transitions are evicted first."""
+    """Replay memory capacity; once full, each new transition evicts the oldest."""
     batch_size: int = 128
     """Transitions per gradient step."""
     learning_starts: int = 1000
     """Transitions to collect before the first gradient step."""
     train_every: int = 8
-    """Environment steps between two calls of the compiled training function."""
-    gradient_steps: int = 4
-    """Gradient steps done inside each call: gradient_steps / train_every of them per env step."""
+    """Environment steps between two calls of the compiled update."""
+    steps_per_execution: int = 4
+    """Gradient steps inside each compiled call (the Keras name): this / train_every per env step."""
     target_sync_every: int = 1
     """Gradient steps between two updates of the target network."""
     target_tau: float = 0.02
-    """Each update sets target = tau * online + (1 - tau) * target: 1.0 is a hard copy."""
-    solved_target_tau: float = 0.002
-    """With --no-early-stop: target_tau from the first passed confirm check on."""
+    """Each target update sets target = tau * online + (1 - tau) * target: 1.0 is a hard copy."""
     loss: str = "huber"
     """TD loss: 'huber' or 'mse'."""
     max_grad_norm: float = 1.0
     """Clip each gradient to this global norm ('inf' disables clipping)."""
     epsilon_schedule: str = "linear"
-    """'linear': from epsilon_start to epsilon_end over env steps; 'episode': x epsilon_decay per episode."""
+    """'linear': epsilon_start to epsilon_end over env steps; 'episode': x epsilon_decay per episode."""
     epsilon_start: float = 1.0
     """Exploration rate at the start of training."""
     epsilon_end: float = 0.05
     """Lowest exploration rate."""
     epsilon_decay_steps: int = 3000
-    """Env steps the linear schedule takes to go from epsilon_start to epsilon_end."""
+    """Env steps the linear schedule takes from epsilon_start to epsilon_end."""
     epsilon_decay: float = 0.95
     """Factor applied to epsilon after every episode by the 'episode' schedule."""
+
+
+# 2. The environments: num_envs copies stepped side by side by Gymnasium's vector API.
+def make_envs(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
+    """Vectorised envs with same-step autoreset, recording each episode's return and length."""
+    # Same-step autoreset: an env whose episode ends is reset within that step, which returns
+    # the new episode's first observation and puts the true last one in info["final_obs"].
+    # Gymnasium's default (next-step) autoreset is a trap for a replay memory: the step after
+    # an episode ends ignores its action and returns the reset, a transition that never happened.
+    envs = gym.make_vec(env_id, num_envs, vectorization_mode="sync",
+                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})  # fmt: skip
+    return gym.wrappers.vector.RecordEpisodeStatistics(envs)
+
+
+def final_observations(next_states: np.ndarray, info: dict) -> np.ndarray:
+    """Where an episode just ended, swap the reset observation back for the true last one."""
+    final, ended = next_states.copy(), info.get("_final_obs", [])
+    for i in np.flatnonzero(ended):
+        final[i] = info["final_obs"][i]
+    return final
+
+
+# 3. Experience replay: a bounded memory of transitions, sampled in random mini-batches.
+# Training on random old transitions rather than the last few breaks the correlation between
+# consecutive steps that makes Q-learning with a network unstable.
+class Transition(NamedTuple):
+    state: np.ndarray
+    action: int
+    next_state: np.ndarray
+    reward: float
+    terminated: bool  # True only when the episode really ended (the pole fell), not at a time limit
+
+
+class Batch(NamedTuple):  # transitions stacked field by field: one array each, a leading axis per sample
+    states: np.ndarray
+    actions: np.ndarray
+    next_states: np.ndarray
+    rewards: np.ndarray
+    terminated: np.ndarray
+
+
+class ReplayMemory:
+    """The last `capacity` transitions, in a collections.deque that evicts the oldest."""
+
+    def __init__(self, capacity: int, seed=None):
+        self.transitions: deque[Transition] = deque(maxlen=capacity)
+        self.rng = np.random.default_rng(seed)
+
+    def __len__(self) -> int:
+        return len(self.transitions)
+
+    def store(self, state, action, next_state, reward, terminated) -> None:
+        state, next_state = np.asarray(state, np.float32), np.asarray(next_state, np.float32)
+        self.transitions.append(Transition(state, int(action), next_state, float(reward), bool(terminated)))
+
+    def sample(self, batch_size: int, batches: int | None = None) -> Batch:
+        """A mini-batch of distinct transitions (as random.sample draws); `batches` of them stacked."""
+        if batch_size > len(self):
+            raise ValueError(f"cannot sample {batch_size} transitions from a memory holding {len(self)}.")
+        picks = [self.rng.choice(len(self), batch_size, replace=False) for _ in range(batches or 1)]
+        rows = [self.transitions[i] for i in np.concatenate(picks)]
+        fields = [np.array(column) for column in zip(*rows)]
+        shape = (batch_size,) if batches is None else (batches, batch_size)
+        dtypes = (np.float32, np.int32, np.float32, np.float32, np.float32)
+        return Batch(*(f.astype(t).reshape(shape + f.shape[1:]) for f, t in zip(fields, dtypes)))
+
+
+# 4. The Q-network: a state in, one Q-value per action out, so a single forward pass scores
+# every action (the architecture of the Atari DQN paper).
+def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128)) -> keras.Model:
+    """An MLP from an observation to a linear Q-value for each action."""
+    inputs = keras.Input(shape=(obs_dim,), name="state")
+    x = inputs
+    for i, units in enumerate(hidden_units):
+        x = layers.Dense(units, activation="relu", name=f"hidden_{i}")(x)
+    return keras.Model(inputs, layers.Dense(n_actions, name="q_values")(x), name="q_network")
+
+
+# 5. The TD target: regress Q(s, a) towards r + gamma * max_a' Q_target(s', a').
+def td_targets(rewards, terminated, next_q_values, gamma: float):
+    """The bootstrap term is dropped only where s' is terminal. A time-limit truncation is not
+    terminal: the pole was still up, and its next state is worth what any state is worth."""
+    return rewards + gamma * tf.reduce_max(next_q_values, axis=-1) * (1.0 - terminated)
+
+
+# The one speed trick beyond a compiled update and parallel envs: call the compiled graph
+# directly (a concrete function), skipping tf.function's argument matching on every call,
+# which here costs more than the network itself. The benchmark prints what it saves.
+CONCRETE_FUNCTIONS = True
+
+
+def compile_xla(function, *specs: tf.TensorSpec):
+    """`function`, compiled once by XLA for arguments of these specs, called with NumPy arrays."""
+    compiled = tf.function(function, input_signature=specs, jit_compile=True)
+    if not CONCRETE_FUNCTIONS:
+        return compiled
+    concrete = compiled.get_concrete_function()
+    return lambda *arrays: concrete(*(tf.constant(a, s.dtype) for a, s in zip(arrays, specs)))
+
+
+# 6. The update, as one compiled function: steps_per_execution gradient steps per call.
+class DQN:
+    """The online Q-network, its target network, the optimiser and the compiled update."""
+
+    def __init__(self, obs_dim: int, n_actions: int, config: Config):
+        self.config, self.n_actions = config, n_actions
+        self.q_network = build_q_network(obs_dim, n_actions, config.hidden_units)
+        self.target_network = build_q_network(obs_dim, n_actions, config.hidden_units)
+        self.target_network.set_weights(self.q_network.get_weights())
+        self.tau = tf.Variable(config.target_tau, trainable=False)  # a variable: Part 2 may lower it
+        clip = None if math.isinf(config.max_grad_norm) else config.max_grad_norm
+        self.optimizer = keras.optimizers.Adam(config.learning_rate, global_clipnorm=clip)
+        self.optimizer.build(self.q_network.trainable_variables)
+        self.loss_fn = keras.losses.Huber() if config.loss == "huber" else keras.losses.MeanSquaredError()
+        state, scalar = (None, None, obs_dim), (None, None)  # (steps_per_execution, batch_size, ...)
+        dtypes = dict(zip(Batch._fields, (tf.float32, tf.int32, tf.float32, tf.float32, tf.float32)))
+        specs = [tf.TensorSpec(state if "states" in name else scalar, dtypes[name]) for name in Batch._fields]
+        self._learn = compile_xla(self._gradient_steps, *specs)
+        self._greedy = compile_xla(self._argmax_q, tf.TensorSpec((None, obs_dim), tf.float32))
+
+    def td_loss(self, batch: Batch):
+        """The loss between Q(s, a) of the actions taken and their TD targets."""
+        # The target is a fixed label, as in supervised learning: no gradient flows into it.
+        targets = tf.stop_gradient(
+            td_targets(batch.rewards, batch.terminated, self.target_network(batch.next_states), self.config.gamma)
+        )
+        q_taken = tf.gather(self.q_network(batch.states), batch.actions, batch_dims=1)
+        return self.loss_fn(targets, q_taken)
+
+    def gradient_step(self, batch: Batch):
+        with tf.GradientTape() as tape:
+            loss = self.td_loss(batch)
+        gradients = tape.gradient(loss, self.q_network.trainable_variables)
+        self.optimizer.apply(gradients, self.q_network.trainable_variables)
+        # The crucial step: the target network trails the online one (a hard copy every C
+        # steps, or with tau < 1 a small step towards it), so the regression target does not
+        # move with every update. Every target_sync_every steps; in between tau is 0.
+        synced = tf.cast(self.optimizer.iterations % self.config.target_sync_every == 0, tf.float32)
+        tau = synced * self.tau
+        for target, online in zip(self.target_network.weights, self.q_network.weights):
+            target.assign(tau * online + (1.0 - tau) * target)
+        return loss
+
+    def _gradient_steps(self, *fields):
+        batches = Batch(*fields)  # each field has a leading axis of steps_per_execution
+        losses = [self.gradient_step(Batch(*(f[k] for f in batches))) for k in range(self.config.steps_per_execution)]
+        mean_q = tf.reduce_mean(tf.reduce_max(self.q_network(batches.states[-1]), axis=-1))
+        return tf.reduce_mean(losses), mean_q
+
+    def learn(self, batches: Batch) -> tuple[float, float]:
+        """One compiled call: a gradient step per mini-batch. Returns the mean TD loss and mean max Q."""
+        loss, mean_q = self._learn(*batches)
+        return float(loss), float(mean_q)
+
+    def _argmax_q(self, states):
+        return tf.argmax(self.q_network(states), axis=-1, output_type=tf.int32)
+
+    def greedy_actions(self, states: np.ndarray) -> np.ndarray:
+        """argmax_a Q(s, a) for a batch of states, in one compiled call."""
+        return self._greedy(states).numpy()
+
+
+# 7. Exploration: epsilon-greedy, with epsilon falling as training goes on.
+def epsilon_at(config: Config, env_steps: int, episodes: int) -> float:
+    """The exploration rate after `env_steps` env steps and `episodes` finished episodes."""
+    if config.epsilon_schedule == "episode":  # the tutorial's: a factor per finished episode
+        return max(config.epsilon_end, config.epsilon_start * config.epsilon_decay**episodes)
+    fraction = min(1.0, env_steps / config.epsilon_decay_steps)
+    return (1.0 - fraction) * config.epsilon_start + fraction * config.epsilon_end
+
+
+def select_actions(agent: DQN, states: np.ndarray, epsilon: float, rng: np.random.Generator) -> np.ndarray:
+    """A random action with probability epsilon, else the greedy one; one per env."""
+    explore = rng.random(len(states)) < epsilon
+    random_actions = rng.integers(agent.n_actions, size=len(states))
+    if explore.all():  # no network call while every env explores
+        return random_actions
+    return np.where(explore, random_actions, agent.greedy_actions(states))
+
+
+# 8. The training loop.
+@dataclass
+class Run:
+    """Everything the next training step depends on (what Part 2 saves for an exact resume)."""
+
+    config: Config
+    envs: gym.vector.VectorEnv
+    agent: DQN
+    memory: ReplayMemory
+    rng: np.random.Generator  # exploration draws
+    states: np.ndarray  # each env's current observation
+    env_steps: int = 0
+    episodes: int = 0
+    loss: float = math.nan  # of the last update
+    mean_q: float = math.nan
+
+
+def new_run(config: Config) -> Run:
+    """Envs, agent, memory and random streams of a fresh run, all derived from config.seed."""
+    # Independent streams from one seed: runs with different seeds share none of them.
+    network, replay, exploration, env_starts = np.random.SeedSequence(config.seed).spawn(4)
+    keras.utils.set_random_seed(int(network.generate_state(1)[0]))  # the networks' first weights
+    envs = make_envs(config.env_id, config.num_envs)
+    agent = DQN(envs.single_observation_space.shape[0], int(envs.single_action_space.n), config)
+    states, _ = envs.reset(seed=env_starts.generate_state(config.num_envs).tolist())  # seeds < 2**32
+    memory = ReplayMemory(config.memory_size, seed=replay)
+    return Run(config, envs, agent, memory, np.random.default_rng(exploration), states)
+
+
+class Bookkeeping:
+    """Where the loop hands finished episodes. This one keeps their returns; Part 2's RunLog does more."""
+
+    stop = False  # set to end training after the current step
+
+    def __init__(self):
+        self.returns: list[float] = []
+
+    def episodes_finished(self, run: Run, returns: np.ndarray, lengths: np.ndarray, epsilon: float) -> None:
+        self.returns.extend(returns.tolist())
+
+
+def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
+    """Act, step the envs, store, learn; hand each step's finished episodes to the bookkeeping."""
+    config, bookkeeping = run.config, bookkeeping or Bookkeeping()
+    while run.env_steps < config.total_steps and run.episodes < config.episodes and not bookkeeping.stop:
+        epsilon = epsilon_at(config, run.env_steps, run.episodes)
+        actions = select_actions(run.agent, run.states, epsilon, run.rng)
+        next_states, rewards, terminated, truncated, info = run.envs.step(actions)
+        # Store `terminated`, not `terminated or truncated`: see td_targets.
+        for transition in zip(run.states, actions, final_observations(next_states, info), rewards, terminated):
+            run.memory.store(*transition)
+        run.states = next_states
+        run.env_steps += config.num_envs
+        # Learn once per train_every env steps (this step crossed a multiple of it).
+        if len(run.memory) >= config.learning_starts and run.env_steps % config.train_every < config.num_envs:
+            run.loss, run.mean_q = run.agent.learn(run.memory.sample(config.batch_size, config.steps_per_execution))
+        finished = terminated | truncated  # either way the episode is over
+        if finished.any():
+            run.episodes += int(finished.sum())
+            stats = info["episode"]  # from RecordEpisodeStatistics
+            bookkeeping.episodes_finished(run, stats["r"][finished], stats["l"][finished], epsilon)
+    return bookkeeping
+
+
+# ======================================================================================
+# Part 2: around the algorithm. The run's settings, evaluation and the check, the bookkeeping,
+# checkpoints and an exact resume, the log and plot, playing a saved agent, the command line.
+
+
+@dataclass
+class Settings(Config):
+    """The algorithm's Config plus how a run is evaluated, stopped and checkpointed."""
+
     eval_every: int = 1000
     """Env steps between greedy evaluations (run when an episode ends)."""
     eval_episodes: int = 10
-    """Greedy episodes per evaluation, on seeds training never uses."""
+    """Greedy episodes of each evaluation: a cheap, noisy screen."""
     confirm_episodes: int = 100
-    """Greedy episodes of the check that must also reach the threshold, to stop early or slow down."""
+    """Greedy episodes of the check that follows a screen at the reward threshold, on other seeds."""
+    early_stop: bool = True
+    """Stop once a check passes; with --no-early-stop, train on with the solved_* step sizes."""
+    solved_learning_rate: float = 1e-4
+    """With --no-early-stop: the learning rate from the first passed check on."""
+    solved_target_tau: float = 0.002
+    """With --no-early-stop: target_tau from the first passed check on."""
     checkpoint_every: int = 25
     """Save models/episode_NNNN.keras every this many episodes."""
-    early_stop: bool = True
-    """Stop once solved: an evaluation, then confirm_episodes more, reach the reward threshold."""
-
-    def validate(self) -> None:
-        """Raise ValueError, with one sentence, for a setting that cannot work."""
-        positive = (
-            "episodes total_steps num_envs memory_size batch_size train_every gradient_steps "
-            "target_sync_every epsilon_decay_steps eval_every eval_episodes confirm_episodes checkpoint_every"
-        )
-        for name in positive.split():
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be a positive whole number, got {getattr(self, name)}.")
-        if not self.hidden_units or min(self.hidden_units) <= 0:
-            raise ValueError(f"hidden_units must be one or more positive widths, got {self.hidden_units}.")
-        for name in ("epsilon_start", "epsilon_end", "epsilon_decay"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}.")
-        for name in ("target_tau", "solved_target_tau"):
-            if not 0.0 < getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must lie in (0, 1], got {getattr(self, name)}.")
-        if not 0.0 <= self.gamma < 1.0:
-            raise ValueError(f"gamma must lie in [0, 1), got {self.gamma}.")
-        for name in ("learning_rate", "solved_learning_rate"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}.")
-        if not self.max_grad_norm > 0:
-            raise ValueError(f"max_grad_norm must be positive (or 'inf'), got {self.max_grad_norm}.")
-        if self.batch_size > self.memory_size:
-            raise ValueError(f"batch_size ({self.batch_size}) cannot exceed memory_size ({self.memory_size}).")
-        if self.learning_starts < self.batch_size:
-            raise ValueError(
-                f"learning_starts ({self.learning_starts}) must be at least batch_size ({self.batch_size})."
-            )
-        if self.train_every % self.num_envs:
-            raise ValueError(f"train_every ({self.train_every}) must be a multiple of num_envs ({self.num_envs}).")
-        if self.loss not in LOSSES:
-            raise ValueError(f"loss must be one of {sorted(LOSSES)}, got {self.loss!r}.")
-        if self.epsilon_schedule not in ("linear", "episode"):
-            raise ValueError(f"epsilon_schedule must be 'linear' or 'episode', got {self.epsilon_schedule!r}.")
 
 
-# The tutorial's own settings (see the article brief): one environment, a 4x16 network, MSE,
-# lr 0.01, a gradient step after every env step, and no target network (a copy every step).
-ARTICLE = Config(
-    episodes=1000,
-    total_steps=1_000_000,
-    num_envs=1,
-    hidden_units=(16, 16, 16, 16),
-    learning_rate=0.01,
-    solved_learning_rate=0.01,
-    gamma=0.95,
-    memory_size=10_000,
-    batch_size=16,
-    learning_starts=160,
-    train_every=1,
-    gradient_steps=1,
-    target_sync_every=1,
-    target_tau=1.0,
-    solved_target_tau=1.0,
-    loss="mse",
-    max_grad_norm=math.inf,
-    epsilon_schedule="episode",
-    epsilon_start=0.4,
-    epsilon_end=0.1,
-    epsilon_decay=0.95,
-    checkpoint_every=10,
-)
-PRESETS = {"default": Config(), "article": ARTICLE}
+# The tutorial's settings: one environment, four Dense(16) layers, MSE, Adam at 0.01, a
+# gradient step after every env step, epsilon x0.95 per episode, and no target network
+# (a hard copy after every step is the same as regressing on the network itself).
+ARTICLE = Settings(
+    num_envs=1, hidden_units=(16, 16, 16, 16), learning_rate=0.01, solved_learning_rate=0.01, gamma=0.95,
+    batch_size=16, learning_starts=160, train_every=1, steps_per_execution=1, target_tau=1.0,
+    solved_target_tau=1.0, loss="mse", max_grad_norm=math.inf, epsilon_schedule="episode",
+    epsilon_start=0.4, epsilon_end=0.1, checkpoint_every=10, total_steps=1_000_000,
+)  # fmt: skip
+PRESETS = {"default": Settings(), "article": ARTICLE}
 
 
-def seed_everything(seed: int) -> np.random.Generator:
-    """Seed Python, NumPy and TensorFlow; return the generator the training loop draws from."""
-    keras.utils.set_random_seed(seed)  # seeds random, np.random and TensorFlow
-    return np.random.default_rng(seed)
-
-
-# --------------------------------------------------------------------------------------
-# Environment
-# --------------------------------------------------------------------------------------
-EVAL_SEED = 100_000  # evaluation episodes use seeds EVAL_SEED, EVAL_SEED + 1, ...
-PLAY_SEED = 200_000  # `play` uses its own range, so a checkpoint is judged on unseen starts
+def check_settings(config: Settings) -> None:
+    """Raise ValueError, with one sentence, for a setting that cannot work."""
+    positive = ("episodes total_steps num_envs memory_size batch_size train_every steps_per_execution "
+                "target_sync_every epsilon_decay_steps eval_every eval_episodes confirm_episodes "
+                "checkpoint_every")  # fmt: skip
+    for name in positive.split():
+        if getattr(config, name) <= 0:
+            raise ValueError(f"{name} must be a positive whole number, got {getattr(config, name)}.")
+    if not config.hidden_units or min(config.hidden_units) <= 0:
+        raise ValueError(f"hidden_units must be one or more positive widths, got {config.hidden_units}.")
+    for name in ("epsilon_start", "epsilon_end", "epsilon_decay"):
+        if not 0.0 <= getattr(config, name) <= 1.0:
+            raise ValueError(f"{name} must lie in [0, 1], got {getattr(config, name)}.")
+    if not 0.0 <= config.gamma < 1.0:
+        raise ValueError(f"gamma must lie in [0, 1), got {config.gamma}.")
+    for name in ("target_tau", "solved_target_tau"):
+        if not 0.0 < getattr(config, name) <= 1.0:
+            raise ValueError(f"{name} must lie in (0, 1], got {getattr(config, name)}.")
+    for name in ("learning_rate", "solved_learning_rate", "max_grad_norm"):
+        if not getattr(config, name) > 0:
+            raise ValueError(f"{name} must be positive, got {getattr(config, name)}.")
+    if config.batch_size > min(config.memory_size, config.learning_starts):
+        raise ValueError(f"batch_size ({config.batch_size}) cannot exceed memory_size or learning_starts.")
+    if config.train_every < config.num_envs:
+        raise ValueError(f"train_every ({config.train_every}) must be at least num_envs ({config.num_envs}).")
+    if config.loss not in ("huber", "mse"):
+        raise ValueError(f"loss must be 'huber' or 'mse', got {config.loss!r}.")
+    if config.epsilon_schedule not in ("linear", "episode"):
+        raise ValueError(f"epsilon_schedule must be 'linear' or 'episode', got {config.epsilon_schedule!r}.")
+    make_env(config.env_id).close()  # an env this DQN cannot drive is refused here
 
 
 def make_env(env_id: str, render_mode: str | None = None, max_steps: int | None = None) -> gym.Env:
-    """Create a Gymnasium env, refusing any that this DQN cannot drive."""
+    """One Gymnasium env for evaluation and play, refusing any that this DQN cannot drive."""
     if render_mode == "rgb_array":
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # draw off-screen: no display needed
     try:
@@ -226,192 +433,21 @@ def make_env(env_id: str, render_mode: str | None = None, max_steps: int | None 
     return env
 
 
-# --------------------------------------------------------------------------------------
-# Experience replay: a bounded FIFO memory of transitions, sampled uniformly at random.
-# Training on random old transitions, not the latest few, breaks the strong correlation
-# between consecutive steps that makes plain online Q-learning with a network unstable.
-# --------------------------------------------------------------------------------------
-class Batch(NamedTuple):
-    """A mini-batch of transitions, one stacked array per field (a leading axis per sample)."""
-
-    states: np.ndarray  # float32 (..., obs_dim)
-    actions: np.ndarray  # int32 (...)
-    rewards: np.ndarray  # float32 (...)
-    next_states: np.ndarray  # float32 (..., obs_dim)
-    terminated: np.ndarray  # float32 (...): 1.0 where next_state is terminal
+# Env seeds. Training starts its envs from seeds below 2**32 (new_run); the screen, the
+# check and `play` each draw theirs from a block of their own above it, so no two of them
+# ever start an episode from the same seed, for any run seed.
+SEED_BLOCKS = {"screen": 1, "check": 2, "play": 3}  # block b holds the seeds [b * 2**32, (b + 1) * 2**32)
+PLAY_SEED = SEED_BLOCKS["play"] * 2**32
 
 
-class ReplayMemory:
-    """A replay memory on collections.deque(maxlen=capacity): a full memory evicts the oldest."""
-
-    def __init__(self, capacity: int, obs_dim: int, seed=None):
-        self.transitions: deque[bytes] = deque(maxlen=capacity)
-        self.obs_dim = obs_dim
-        self.rng = np.random.default_rng(seed)
-
-    def store(self, state, action, reward, next_state, terminated) -> None:
-        # Each transition is one packed float32 row: state, action, reward, next_state,
-        # terminated. Sampling then joins rows into one array instead of stacking five
-        # fields of small arrays one by one, which keeps a 64-sample batch cheap.
-        row = np.concatenate((state, (action, reward), next_state, (terminated,)), dtype=np.float32)
-        self.transitions.append(row.tobytes())
-
-    def __len__(self) -> int:
-        return len(self.transitions)
-
-    def sample(self, batch_size: int, batches: int | None = None) -> Batch:
-        """Draw transitions uniformly with replacement; with `batches`, shape (batches, batch_size)."""
-        count = batch_size * (batches or 1)
-        if batch_size > len(self):
-            raise ValueError(f"cannot sample {batch_size} transitions from a memory holding {len(self)}.")
-        picks = self.rng.integers(len(self), size=count).tolist()
-        # map() looks the rows up in C, twice as fast as a Python loop over the deque.
-        rows = np.frombuffer(b"".join(map(self.transitions.__getitem__, picks)), dtype=np.float32)
-        rows = rows.reshape((batch_size, -1) if batches is None else (batches, batch_size, -1))
-        d = self.obs_dim
-        return Batch(
-            states=rows[..., :d],
-            actions=rows[..., d].astype(np.int32),
-            rewards=rows[..., d + 1],
-            next_states=rows[..., d + 2 : 2 * d + 2],
-            terminated=rows[..., 2 * d + 2],
-        )
+def env_seeds(seed: int, use: str, count: int) -> list[int]:
+    """`count` consecutive env seeds of run `seed` for one use, all inside that use's block."""
+    start = int(np.random.SeedSequence([seed, SEED_BLOCKS[use]]).generate_state(1)[0]) % (2**32 - count)
+    return [SEED_BLOCKS[use] * 2**32 + start + i for i in range(count)]
 
 
-# --------------------------------------------------------------------------------------
-# The Q-network: state in, one Q-value per action out, so one forward pass scores every
-# action at once (the architecture of the Atari DQN paper).
-# --------------------------------------------------------------------------------------
-def build_q_network(
-    observation_space: gym.spaces.Box, action_space: gym.spaces.Discrete, hidden_units=(64, 64)
-) -> keras.Model:
-    """An MLP from the env's observation to a linear Q-value for each of its actions."""
-    inputs = keras.Input(shape=observation_space.shape, name="state")
-    x = inputs
-    for i, units in enumerate(hidden_units):
-        x = layers.Dense(units, activation="relu", name=f"hidden_{i}")(x)
-    q_values = layers.Dense(int(action_space.n), name="q_values")(x)
-    return keras.Model(inputs, q_values, name="q_network")
-
-
-# --------------------------------------------------------------------------------------
-# The update: regress Q(s, a) towards r + gamma * max_a' Q_target(s', a').
-# --------------------------------------------------------------------------------------
-def td_targets(rewards, terminated, next_q_values, gamma: float):
-    """TD targets: the bootstrap term is dropped only where s' is terminal.
-
-    A time-limit truncation is *not* terminal: the pole was still up, so its value is
-    bootstrapped like any other state. Only `terminated` zeroes the future.
-    """
-    return rewards + gamma * tf.reduce_max(next_q_values, axis=-1) * (1.0 - terminated)
-
-
-LOSSES = {"huber": keras.losses.Huber, "mse": keras.losses.MeanSquaredError}
-
-
-class DQN:
-    """The online Q-network, its target network, the optimizer and the compiled update."""
-
-    def __init__(self, observation_space, action_space, config: Config):
-        self.gamma = config.gamma
-        self.target_sync_every = config.target_sync_every
-        self.target_tau = tf.Variable(config.target_tau, trainable=False)  # a variable: slow_down changes it
-        self.q_network = build_q_network(observation_space, action_space, config.hidden_units)
-        self.target_network = build_q_network(observation_space, action_space, config.hidden_units)
-        self.target_network.set_weights(self.q_network.get_weights())
-        clipnorm = None if math.isinf(config.max_grad_norm) else config.max_grad_norm
-        self.optimizer = keras.optimizers.Adam(config.learning_rate, global_clipnorm=clipnorm)
-        self.optimizer.build(self.q_network.trainable_variables)
-        self.loss_fn = LOSSES[config.loss]()
-        self.greedy_actions = greedy_policy(self.q_network)
-        # Compiled once for any number of batches of any size: a concrete function skips
-        # tf.function's per-call argument matching, which costs more than the network here.
-        obs_shape = observation_space.shape
-        spec = Batch(*(tf.TensorSpec((None, None, *shape), dtype) for shape, dtype in
-                       [(obs_shape, tf.float32), ((), tf.int32), ((), tf.float32), (obs_shape, tf.float32),
-                        ((), tf.float32)]))  # fmt: skip
-        states = tf.TensorSpec((None, *obs_shape), tf.float32)
-        self._train = tf.function(self._train_steps, jit_compile=True).get_concrete_function(spec, states)
-
-    def td_loss(self, batch: Batch):
-        """The loss between Q(s, a) of the actions taken and their TD targets."""
-        targets = td_targets(batch.rewards, batch.terminated, self.target_network(batch.next_states), self.gamma)
-        q_taken = tf.gather(self.q_network(batch.states), batch.actions, batch_dims=1)
-        return self.loss_fn(targets, q_taken)
-
-    # Straight-line TensorFlow, no Python `if` or `for` on tensors for AutoGraph to rewrite:
-    # telling it so skips its source-to-source pass here, about a quarter of a second of start-up.
-    @tf.autograph.experimental.do_not_convert
-    def _gradient_step(self, batch: Batch):
-        with tf.GradientTape() as tape:
-            loss = self.td_loss(batch)
-        grads = tape.gradient(loss, self.q_network.trainable_variables)
-        self.optimizer.apply(grads, self.q_network.trainable_variables)
-        # The target network trails the online one (a hard copy every C steps, or with
-        # tau < 1 a small step towards it), so the regression target does not jump with
-        # every update: the crucial difference from plain Q-learning with a network.
-        # The price is speed: values can only grow as fast as the target follows. Starting
-        # from zero, Q(s) climbs towards 1 / (1 - gamma) at about tau * (1 - gamma) per
-        # gradient step, so tau (or 1 / C) sets how many steps a reward takes to reach
-        # states far from it; CartPole is solved once Q sees the cart drift ~100 steps ahead.
-        # Every target_sync_every steps, and as a 0/1 factor rather than an `if`: tau is 0
-        # (the target stays as it is) on the steps in between.
-        synced = tf.cast(self.optimizer.iterations % self.target_sync_every == 0, tf.float32)
-        tau = synced * self.target_tau
-        for target, online in zip(self.target_network.weights, self.q_network.weights):
-            target.assign(tau * online + (1.0 - tau) * target)
-        return loss
-
-    def train(self, batches: Batch, states: np.ndarray) -> tuple[float, np.ndarray]:
-        """Run one gradient step per mini-batch in `batches` (leading axis) in one XLA call.
-
-        A call into TensorFlow costs hundreds of microseconds here, more than a gradient
-        step on this small network: doing many steps per call amortises that. For the same
-        reason the call also returns the greedy actions for `states` under the updated
-        network: the training loop passes the states its envs are in, so its next step
-        needs no call of its own. Returns the mean TD loss over the steps and those actions.
-        """
-        loss, actions = self._train(Batch(*(tf.constant(field) for field in batches)), tf.constant(states, tf.float32))
-        return float(loss), actions.numpy()
-
-    def slow_down(self, learning_rate: float, target_tau: float) -> None:
-        """Take smaller steps from now on: a new learning rate and target_tau, no recompiling."""
-        self.optimizer.learning_rate.assign(learning_rate)
-        self.target_tau.assign(target_tau)
-
-    def _train_steps(self, batches: Batch, states):
-        steps = tf.shape(batches.rewards)[0]
-        total = tf.constant(0.0)
-        for k in tf.range(steps):
-            total += self._gradient_step(Batch(*(field[k] for field in batches)))
-        return total / tf.cast(steps, tf.float32), argmax_actions(self.q_network, states)
-
-
-# --------------------------------------------------------------------------------------
-# Acting: epsilon-greedy over the parallel envs, and the exploration schedules.
-# --------------------------------------------------------------------------------------
-def epsilon_at(config: Config, env_steps: int, episodes: int) -> float:
-    """The exploration rate after `env_steps` steps and `episodes` finished episodes."""
-    if config.epsilon_schedule == "episode":  # the tutorial's: multiply by a factor per episode
-        return max(config.epsilon_end, config.epsilon_start * config.epsilon_decay**episodes)
-    fraction = min(1.0, env_steps / config.epsilon_decay_steps)
-    return (1.0 - fraction) * config.epsilon_start + fraction * config.epsilon_end
-
-
-def select_actions(greedy: Callable, states: np.ndarray, epsilon: float, n_actions: int, rng) -> np.ndarray:
-    """Epsilon-greedy: a random action with probability epsilon, else the greedy one."""
-    explore = rng.random(len(states)) < epsilon
-    random_actions = rng.integers(n_actions, size=len(states))
-    if explore.all():  # skip the network call while exploring fully
-        return random_actions
-    return np.where(explore, random_actions, greedy(states))
-
-
-# --------------------------------------------------------------------------------------
-# Evaluation and playing: several episodes side by side, one network call per step.
-# --------------------------------------------------------------------------------------
-def run_episodes(policy: Callable, envs: list[gym.Env], seeds: list[int], frames: list | None = None) -> list[float]:
-    """Play one episode in each env, side by side, with `policy` (batch of states -> actions).
+def run_episodes(policy, envs: list[gym.Env], seeds: list[int], frames: list | None = None) -> list[float]:
+    """Play one episode in each env, side by side, with `policy` (a batch of states -> actions).
 
     Returns the episode returns. With `frames`, envs[0] (made with render_mode="rgb_array")
     is rendered after every step and its frames appended to the list.
@@ -433,140 +469,19 @@ def run_episodes(policy: Callable, envs: list[gym.Env], seeds: list[int], frames
     return returns.tolist()
 
 
-def argmax_actions(q_network: keras.Model, states):
-    """The greedy action argmax_a Q(s, a) of each state in a batch, as TensorFlow ops."""
-    return tf.argmax(q_network(states), axis=-1, output_type=tf.int32)
-
-
-def greedy_policy(q_network: keras.Model) -> Callable[[np.ndarray], np.ndarray]:
-    """argmax_a Q(s, a) for a batch of states, as one compiled call for the whole batch."""
-    states = tf.TensorSpec((None, *q_network.input_shape[1:]), tf.float32)
-    act = tf.function(lambda s: argmax_actions(q_network, s), jit_compile=True)
-    # This call runs once per step of every evaluation and played episode (in training, the
-    # train call mostly supplies the actions), where overhead costs more than the network:
-    # a concrete function skips tf.function's per-call argument matching, and XLA fuses the
-    # layers into a few kernels (a little faster per call than the plain graph here, at the
-    # price of about 0.1 s of compiling for each new batch size).
-    act = act.get_concrete_function(states)
-    return lambda batch: act(tf.constant(batch, tf.float32)).numpy()
-
-
-def random_policy(n_actions: int, seed: int) -> Callable:
+def random_policy(n_actions: int, seed: int):
     rng = np.random.default_rng(seed)
     return lambda states: rng.integers(n_actions, size=len(states))
 
 
 # --------------------------------------------------------------------------------------
-# Saving: every file is written to a temporary name in its folder, then renamed over the
-# target, so an interrupted save never leaves a truncated file where a good one was.
+# The bookkeeping of a run: one row per episode, evaluations, the best and periodic
+# checkpoints, the progress bar, TensorBoard, Ctrl-C.
 # --------------------------------------------------------------------------------------
-UMASK = os.umask(0o022)
-os.umask(UMASK)
+LOG_FIELDS = ["episode", "env_steps", "return", "length", "epsilon", "loss", "mean_q", "eval_return",
+              "check_return", "wall_seconds"]  # fmt: skip
 
 
-def atomic_write(path: Path, write: Callable[[str], object]) -> None:
-    """Call write(temp_path) and move the result to `path` in one step (os.replace)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o666 & ~UMASK)  # mkstemp makes files private; give them the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.remove(tmp)
-        raise
-
-
-def state_path(checkpoint: Path) -> Path:
-    """The file beside a checkpoint that holds what resuming needs beyond the weights."""
-    return checkpoint.with_suffix(".state.npz")
-
-
-def save_checkpoint(path: Path, agent: DQN, progress: dict) -> None:
-    """Write `path` (.keras, plain Keras) and its resume state beside it."""
-    arrays = {f"target_{i}": w for i, w in enumerate(agent.target_network.get_weights())}
-    arrays |= {f"optimizer_{i}": v.numpy() for i, v in enumerate(agent.optimizer.variables)}
-    arrays["progress"] = np.array(json.dumps(progress))
-
-    def write_state(tmp):
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-
-    atomic_write(state_path(path), write_state)
-    atomic_write(path, agent.q_network.save)
-
-
-def load_q_network(path: str | os.PathLike, env: gym.Env | None = None) -> keras.Model:
-    """Load a .keras Q-network safely (no embedded code runs) and check it fits `env`."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"checkpoint {path} does not exist.")
-    if not zipfile.is_zipfile(path):
-        raise ValueError(f"{path} is not a Keras model file (.keras).")
-    try:
-        with _quiet_stderr():
-            model = keras.models.load_model(path, compile=False, safe_mode=True)
-    except Exception as error:
-        if "safe_mode" in str(error):
-            raise ValueError(f"{path} carries code (a Lambda layer); refusing to run it.") from None
-        raise ValueError(f"{path} is not a loadable Keras model ({type(error).__name__}).") from None
-    if env is not None:
-        obs_dim, n_actions = env.observation_space.shape[0], int(env.action_space.n)
-        if model.input_shape[1:] != (obs_dim,) or model.output_shape[1:] != (n_actions,):
-            raise ValueError(
-                f"{path} maps {model.input_shape[1:]} to {model.output_shape[1:]}, but "
-                f"{env.spec.id} needs ({obs_dim},) to ({n_actions},)."
-            )
-    return model
-
-
-LOG_FIELDS = ["episode", "env_steps", "return", "length", "epsilon", "loss", "eval_return", "wall_seconds"]
-
-
-def write_log(path: Path, rows: list[dict]) -> None:
-    def write(tmp):
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, LOG_FIELDS)
-            writer.writeheader()
-            writer.writerows(rows)
-
-    atomic_write(path, write)
-
-
-def plot_rewards(rows: list[dict], threshold: float | None, checkpoints: list[int], best_episode):
-    """The training curve: returns, rolling mean, greedy evaluations, threshold, checkpoints."""
-    from matplotlib.figure import Figure  # imported here: only needed once training is done
-
-    episodes = np.array([r["episode"] for r in rows])
-    returns = np.array([r["return"] for r in rows], dtype=float)
-    window = 20
-    rolling = np.array([returns[max(0, i - window + 1) : i + 1].mean() for i in range(len(returns))])
-    evals = [(r["episode"], r["eval_return"]) for r in rows if r["eval_return"] != ""]
-
-    fig = Figure(figsize=(9, 4.5), layout="constrained")
-    ax = fig.subplots()
-    ax.plot(episodes, returns, color="tab:blue", alpha=0.3, lw=1, label="return per episode")
-    ax.plot(episodes, rolling, color="tab:blue", lw=2, label=f"rolling mean ({window} episodes)")
-    if evals:
-        ax.plot(*zip(*evals), "o-", color="tab:orange", ms=4, lw=1, label="greedy evaluation (mean)")
-    if threshold is not None:
-        ax.axhline(threshold, color="tab:green", ls="--", lw=1, label=f"solved ({threshold:g})")
-    marks = [e for e in checkpoints if e <= episodes.max(initial=0)]
-    if marks:
-        ax.plot(marks, np.full(len(marks), ax.get_ylim()[0]), "|", color="gray", ms=12, label="checkpoint")
-    best = [(e, v) for e, v in evals if e == best_episode]
-    if best:
-        ax.plot(*best[0], "*", color="tab:red", ms=16, label=f"best.keras (episode {best_episode})")
-    ax.set(xlabel="episode", ylabel="return", title="DQN training")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8)
-    return fig
-
-
-# --------------------------------------------------------------------------------------
-# The training loop
-# --------------------------------------------------------------------------------------
 @dataclass
 class RunPaths:
     models_dir: Path
@@ -587,275 +502,429 @@ class RunPaths:
     def plot(self) -> Path:
         return self.plots_dir / "rewards.png"
 
-    def existing_run(self) -> list[Path]:
-        """Files of an earlier run that a new run would overwrite or mix with."""
-        found = [self.best, self.log] + sorted(self.models_dir.glob("episode_*.keras"))
-        return [p for p in found if p.exists()]
-
-    def prepare(self) -> None:
-        """Create both folders and prove they can be written, before any training starts."""
+    def prepare(self, fresh: bool, overwrite: bool) -> None:
+        """Create both folders, prove they can be written, and clear (or refuse) an earlier run."""
         for folder in (self.models_dir, self.plots_dir):
             try:
                 folder.mkdir(parents=True, exist_ok=True)
-                with tempfile.TemporaryFile(dir=folder):
-                    pass
+                probe = folder / f".write-test-{os.getpid()}"
+                probe.touch()
+                probe.unlink()
             except OSError as error:
                 raise ValueError(f"cannot write to folder {folder} ({error.strerror}).") from None
-
-
-class StopRequest:
-    """Turns SIGINT/SIGTERM into a flag the loop checks after each step."""
-
-    def __init__(self):
-        self.signal: int | None = None
-
-    def __call__(self, signum, frame):
-        self.signal = signum
-
-    @contextlib.contextmanager
-    def installed(self):
-        previous = {s: signal.signal(s, self) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            yield self
-        finally:
-            for s, handler in previous.items():
-                signal.signal(s, handler)
-
-
-@dataclass
-class TrainResult:
-    rows: list[dict]
-    best_eval: float
-    best_episode: int | None
-    solved_step: int | None
-    interrupted: int | None  # the signal number that stopped training, if any
-    last_checkpoint: Path | None
-
-
-def train(
-    config: Config,
-    models_dir="models",
-    plots_dir="plots",
-    resume: str | os.PathLike | None = None,
-    overwrite: bool = False,
-    progress: bool = True,
-) -> TrainResult:
-    """Train a DQN, checkpoint it, keep the best by greedy evaluation, write the log and plot."""
-    from tqdm.auto import tqdm  # the notebook widget in Jupyter, a text bar in a shell
-
-    config.validate()
-    paths = RunPaths(Path(models_dir), Path(plots_dir))
-    env = make_env(config.env_id)
-    threshold = env.spec.reward_threshold
-    start = {"episode": 0, "env_steps": 0, "wall_seconds": 0.0, "rows": [], "best_eval": -math.inf,
-             "best_episode": None, "checkpoints": [], "passed_check": False}  # fmt: skip
-    paths.prepare()
-    if resume is None:
-        clash = paths.existing_run()
-        if clash and not overwrite:
+        earlier = [self.best, self.log, *sorted(self.models_dir.glob("episode_*.keras"))]
+        earlier = [path for path in earlier if path.exists()] if fresh else []
+        if earlier and not overwrite:
             raise ValueError(
-                f"{clash[0]} belongs to an earlier run; pass --overwrite to replace that run, "
+                f"{earlier[0]} belongs to an earlier run; pass --overwrite to replace that run, "
                 "--resume CHECKPOINT to continue it, or --models-dir/--plots-dir to train elsewhere."
             )
-        for old in clash:  # --overwrite: the earlier run's files go, the shipped checkpoint stays
-            old.unlink()
-            state_path(old).unlink(missing_ok=True)
+        for path in earlier:  # --overwrite: the earlier run's files go, the shipped checkpoint stays
+            path.unlink()
+            state_path(path).unlink(missing_ok=True)
 
-    rng = seed_everything(config.seed)
-    agent = DQN(env.observation_space, env.action_space, config)
+
+class RunLog(Bookkeeping):
+    """Part 2's bookkeeping: what happens each time the training loop hands over finished episodes."""
+
+    def __init__(self, config: Settings, paths: RunPaths, progress: bool = True, tensorboard: str | None = None):
+        super().__init__()
+        self.config, self.paths = config, paths
+        self.threshold = gym.spec(config.env_id).reward_threshold  # 475 for CartPole-v1
+        self.rows: list[dict] = []
+        self.checkpoints: list[int] = []  # episodes with a checkpoint, for the plot
+        self.best_eval, self.best_check, self.best_episode = -math.inf, -math.inf, None
+        self.passed_check = False
+        self.screen_step: int | None = None  # the first screen at the threshold
+        self.solved_step: int | None = None  # the first passed check
+        self.next_eval = config.eval_every
+        self.signal: int | None = None  # the signal that stopped training, if any
+        self.started = time.perf_counter()
+        # The screen and the check play fixed seeds of their own: a check never replays the screen.
+        self.screen = (env_seeds(config.seed, "screen", config.eval_episodes), [])
+        self.check = (env_seeds(config.seed, "check", config.confirm_episodes), [])
+        self.bar = tqdm(total=config.episodes, disable=not progress, unit="ep", dynamic_ncols=True)
+        self.writer = tf.summary.create_file_writer(tensorboard) if tensorboard else None
+
+    def state(self) -> dict:
+        """What resuming needs to carry the log on (JSON)."""
+        names = ("rows", "checkpoints", "best_eval", "best_check", "best_episode", "passed_check",
+                 "screen_step", "solved_step", "next_eval")  # fmt: skip
+        return {name: getattr(self, name) for name in names} | {"wall_seconds": self.seconds()}
+
+    def load(self, state: dict, run: Run) -> None:
+        for name, value in state.items():
+            if name != "wall_seconds":
+                setattr(self, name, value)
+        self.started = time.perf_counter() - state["wall_seconds"]
+        self.bar.reset(total=self.config.episodes)
+        self.bar.update(len(self.rows))
+        if self.passed_check and not self.config.early_stop:  # resuming a run that had passed: keep its small steps
+            self.slow_down(run)
+
+    def seconds(self) -> float:
+        return time.perf_counter() - self.started
+
+    def say(self, line: str) -> None:
+        self.bar.write(line)
+        sys.stdout.flush()
+
+    def episodes_finished(self, run: Run, returns: np.ndarray, lengths: np.ndarray, epsilon: float) -> None:
+        first = run.episodes - len(returns) + 1
+        for episode, episode_return, length in zip(range(first, run.episodes + 1), returns, lengths):
+            self.rows.append({"episode": episode, "env_steps": run.env_steps, "return": float(episode_return),
+                              "length": int(length), "epsilon": round(epsilon, 4), "loss": _rounded(run.loss),
+                              "mean_q": _rounded(run.mean_q), "eval_return": "", "check_return": "",
+                              "wall_seconds": round(self.seconds(), 3)})  # fmt: skip
+            self.to_tensorboard(run, self.rows[-1])
+        self.bar.update(len(returns))
+        recent = [row["return"] for row in self.rows[-20:]]
+        self.bar.set_postfix(return_=f"{returns[-1]:.0f}", mean20=f"{np.mean(recent):.0f}", eps=f"{epsilon:.2f}",
+                             steps_s=f"{run.env_steps / self.seconds():.0f}", refresh=False)  # fmt: skip
+        if run.env_steps >= self.next_eval:
+            self.next_eval = (run.env_steps // self.config.eval_every + 1) * self.config.eval_every
+            self.evaluate(run)
+        # Saved last, once this step's bookkeeping is done: a checkpoint resumes exactly from here.
+        if (first - 1) // self.config.checkpoint_every != run.episodes // self.config.checkpoint_every:
+            self.save(run, self.paths.checkpoint(run.episodes))
+
+    def greedy_mean(self, run: Run, seeds_and_envs: tuple[list[int], list[gym.Env]]) -> float:
+        seeds, envs = seeds_and_envs
+        if not envs:  # made on first use
+            envs.extend(make_env(self.config.env_id) for _ in seeds)
+        return float(np.mean(run_episodes(run.agent.greedy_actions, envs, seeds)))
+
+    def evaluate(self, run: Run) -> None:
+        """The screen; at the threshold the larger check; and best.keras."""
+        row = self.rows[-1] if self.rows else {}
+        row["eval_return"] = screen = self.greedy_mean(run, self.screen)
+        at_threshold = self.threshold is not None and screen >= self.threshold
+        if at_threshold and self.screen_step is None:
+            self.screen_step = run.env_steps
+            self.say(f"screen: greedy evaluation {screen:.1f} >= {self.threshold:g} at episode {run.episodes}, env "
+                     f"step {run.env_steps}; checking over {self.config.confirm_episodes} other episodes")  # fmt: skip
+        if at_threshold and not self.passed_check:
+            row["check_return"] = check = self.greedy_mean(run, self.check)
+            if check >= self.threshold:
+                self.pass_check(run, screen, check)
+                return
+            self.say(f"check over {self.config.confirm_episodes} greedy episodes: mean return {check:.1f}, "
+                     "training on")  # fmt: skip
+        if screen > self.best_eval:
+            # Once a check has passed, best.keras only gives way to a model whose own check is as good.
+            check = -math.inf
+            if self.passed_check:
+                row["check_return"] = check = self.greedy_mean(run, self.check)
+            if check >= self.best_check:
+                self.save_best(run, screen, check)
+
+    def pass_check(self, run: Run, screen: float, check: float) -> None:
+        self.passed_check, self.solved_step = True, run.env_steps
+        self.save_best(run, screen, check)
+        self.say(f"solved: check over {self.config.confirm_episodes} greedy episodes: mean return {check:.1f} >= "
+                 f"{self.threshold:g} at episode {run.episodes}, env step {run.env_steps}, "
+                 f"{self.seconds():.1f} s of training")  # fmt: skip
+        if self.config.early_stop:
+            self.stop = True
+            return self.say("stopping")
+        self.slow_down(run)
+        self.say(f"training on with learning rate {self.config.solved_learning_rate:g}, "
+                 f"target tau {self.config.solved_target_tau:g}")  # fmt: skip
+
+    def slow_down(self, run: Run) -> None:
+        # A DQN that trains on at full speed tends to unlearn a policy that works: a solved
+        # policy rests on tiny differences between the two actions' values, smaller than the
+        # error of a full-size step. With smaller steps it survives far more often, not always.
+        run.agent.optimizer.learning_rate.assign(self.config.solved_learning_rate)
+        run.agent.tau.assign(self.config.solved_target_tau)
+
+    def save_best(self, run: Run, screen: float, check: float) -> None:
+        self.best_eval, self.best_check, self.best_episode = screen, check, run.episodes
+        self.save(run, self.paths.best)
+
+    def save(self, run: Run, path: Path) -> None:
+        if path != self.paths.best and run.episodes not in self.checkpoints:
+            self.checkpoints.append(run.episodes)
+        save_checkpoint(path, run, self)
+        if path != self.paths.best:
+            write_log(self.paths.log, self.rows)
+
+    def to_tensorboard(self, run: Run, row: dict) -> None:
+        """Scalars named as CleanRL names them, against env steps."""
+        if self.writer is None:
+            return
+        with self.writer.as_default(step=run.env_steps):
+            tf.summary.scalar("charts/episodic_return", row["return"])
+            tf.summary.scalar("charts/epsilon", row["epsilon"])
+            tf.summary.scalar("charts/SPS", run.env_steps / self.seconds())
+            if row["loss"] != "":
+                tf.summary.scalar("losses/td_loss", row["loss"])
+                tf.summary.scalar("losses/q_values", row["mean_q"])
+
+    def finish(self, run: Run) -> Path:
+        """After the loop: an evaluation if the run ended on its budget, the last checkpoint, CSV, plot."""
+        if self.signal is None and not (self.rows and self.rows[-1]["eval_return"] != ""):
+            self.evaluate(run)  # so every finished run has a best.keras
+        last = self.paths.checkpoint(run.episodes)
+        self.save(run, last)
+        fig = plot_rewards(self.rows, self.threshold, self.checkpoints, self.best_episode)
+        atomic_write(self.paths.plot, fig.savefig)
+        self.bar.close()
+        for env in self.screen[1] + self.check[1]:
+            env.close()
+        if self.writer is not None:
+            self.writer.flush()
+        return last
+
+    @contextlib.contextmanager
+    def stopping_on_signals(self):
+        """SIGINT (Ctrl-C) and SIGTERM end training after the current step, not in the middle of it."""
+
+        def handler(signum, frame):
+            self.signal, self.stop = signum, True
+
+        previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for s, old in previous.items():
+                signal.signal(s, old)
+
+
+def _rounded(value: float, digits: int = 5):
+    return "" if math.isnan(value) else round(value, digits)
+
+
+def train_and_save(config: Settings, models_dir="models", plots_dir="plots", resume=None, overwrite=False,
+                   progress=True, tensorboard=None) -> RunLog:  # fmt: skip
+    """Train with Part 2's bookkeeping: checkpoints, best.keras, the CSV log and the reward plot."""
+    check_settings(config)
+    paths = RunPaths(Path(models_dir), Path(plots_dir))
+    paths.prepare(fresh=resume is None, overwrite=overwrite)
+    run = new_run(config)
+    log = RunLog(config, paths, progress, tensorboard)
     if resume is not None:
-        start = restore(agent, Path(resume), env)
-    memory = ReplayMemory(config.memory_size, env.observation_space.shape[0], seed=[config.seed, start["env_steps"]])
-    envs = [env] + [make_env(config.env_id) for _ in range(config.num_envs - 1)]
-    states = np.stack([e.reset(seed=config.seed + i + start["env_steps"])[0] for i, e in enumerate(envs)]).astype(
-        np.float32
-    )
-    episode_returns = np.zeros(config.num_envs)
-    episode_lengths = np.zeros(config.num_envs, dtype=int)
-    n_actions = int(env.action_space.n)
-
-    episode, env_steps = start["episode"], start["env_steps"]
-    rows, checkpoints = start["rows"], start["checkpoints"]
-    best_eval, best_episode = start["best_eval"], start["best_episode"]
-    passed_check = start.get("passed_check", False)  # absent from checkpoints of older versions
-    if passed_check:  # resuming a run that had passed: it goes on with the smaller steps
-        agent.slow_down(config.solved_learning_rate, config.solved_target_tau)
-    next_eval = (env_steps // config.eval_every + 1) * config.eval_every
-    loss, solved_step, stop_now, next_greedy = math.nan, None, False, None
-    eval_seeds = list(range(EVAL_SEED, EVAL_SEED + config.eval_episodes))
-    eval_envs = [make_env(config.env_id) for _ in eval_seeds]
-    # "Solved" for CartPole-v1 means a mean of 475 over 100 episodes. Ten evaluation
-    # episodes are a cheap, noisy screen, so a larger check follows the first that pass.
-    confirm_seeds = list(range(EVAL_SEED, EVAL_SEED + config.confirm_episodes))
-    confirm_envs = [make_env(config.env_id) for _ in confirm_seeds] if threshold is not None else []
-    t0 = time.perf_counter() - start["wall_seconds"]
-
-    def progress_state(epsilon):
-        return {"config": dataclasses.asdict(config), "episode": episode, "env_steps": env_steps,
-                "epsilon": epsilon, "wall_seconds": time.perf_counter() - t0, "rows": rows,
-                "best_eval": best_eval, "best_episode": best_episode, "checkpoints": checkpoints,
-                "passed_check": passed_check}  # fmt: skip
-
-    bar = tqdm(total=config.episodes, initial=episode, disable=not progress, unit="ep", dynamic_ncols=True)
-    stop = StopRequest()
-    with stop.installed():
-        while episode < config.episodes and env_steps < config.total_steps and stop.signal is None:
-            epsilon = epsilon_at(config, env_steps, episode)
-            # The last train call, if it came right before, already worked out the greedy actions.
-            greedy = agent.greedy_actions if next_greedy is None else lambda _: next_greedy  # noqa: B023 (used at once)
-            actions = select_actions(greedy, states, epsilon, n_actions, rng)
-            finished = []
-            for i, e in enumerate(envs):
-                next_state, reward, terminated, truncated, _ = e.step(int(actions[i]))
-                # Store `terminated`, not `terminated or truncated`: see td_targets.
-                memory.store(states[i], actions[i], reward, next_state, terminated)
-                episode_returns[i] += reward
-                episode_lengths[i] += 1
-                if terminated or truncated:  # either way the episode is over
-                    finished.append((episode_returns[i], episode_lengths[i]))
-                    episode_returns[i], episode_lengths[i] = 0.0, 0
-                    next_state, _ = e.reset()
-                states[i] = next_state
-            env_steps += config.num_envs
-            next_greedy = None  # the actions of the states before this step are stale now
-
-            if len(memory) >= config.learning_starts and env_steps % config.train_every == 0:
-                batches = memory.sample(config.batch_size, batches=config.gradient_steps)
-                loss, next_greedy = agent.train(batches, states)
-
-            for episode_return, length in finished:
-                episode += 1
-                row = {"episode": episode, "env_steps": env_steps, "return": float(episode_return),
-                       "length": int(length), "epsilon": round(epsilon, 4),
-                       "loss": "" if math.isnan(loss) else round(loss, 5), "eval_return": "",
-                       "wall_seconds": round(time.perf_counter() - t0, 3)}  # fmt: skip
-                rows.append(row)
-                if env_steps >= next_eval:
-                    next_eval = (env_steps // config.eval_every + 1) * config.eval_every
-                    row["eval_return"] = float(np.mean(run_episodes(agent.greedy_actions, eval_envs, eval_seeds)))
-                    if row["eval_return"] > best_eval:
-                        best_eval, best_episode = row["eval_return"], episode
-                        save_checkpoint(paths.best, agent, progress_state(epsilon))
-                    if threshold is not None and row["eval_return"] >= threshold and solved_step is None:
-                        solved_step = env_steps
-                        bar.write(
-                            f"solved: greedy evaluation {row['eval_return']:.1f} >= {threshold:g} at episode "
-                            f"{episode}, env step {env_steps}, {time.perf_counter() - t0:.1f} s of training, "
-                            f"{time.time() - PROCESS_START:.1f} s since start"
-                        )
-                        sys.stdout.flush()
-                    if confirm_envs and row["eval_return"] >= threshold and not passed_check:
-                        confirmed = float(np.mean(run_episodes(agent.greedy_actions, confirm_envs, confirm_seeds)))
-                        passed_check = confirmed >= threshold
-                        stop_now = passed_check and config.early_stop
-                        verdict = "stopping" if stop_now else "training on"
-                        if passed_check and not stop_now:
-                            # A DQN that trains on at full speed tends to unlearn a policy that works
-                            # (in one collapsed run its Q-values had drifted from 100, what a pole that
-                            # never falls is worth at gamma 0.99, to over 200). With smaller steps a solved
-                            # policy survives far more often, though not always: README, "Staying solved".
-                            agent.slow_down(config.solved_learning_rate, config.solved_target_tau)
-                            verdict += (f" with learning rate {config.solved_learning_rate:g}, "
-                                        f"target tau {config.solved_target_tau:g}")  # fmt: skip
-                        bar.write(f"check over {len(confirm_envs)} greedy episodes: mean return {confirmed:.1f}, "
-                                  + verdict)  # fmt: skip
-                        if passed_check and best_episode != episode:  # passed, though an earlier evaluation scored more
-                            best_eval, best_episode = row["eval_return"], episode
-                            save_checkpoint(paths.best, agent, progress_state(epsilon))
-                if episode % config.checkpoint_every == 0:
-                    checkpoints.append(episode)
-                    save_checkpoint(paths.checkpoint(episode), agent, progress_state(epsilon))
-                    write_log(paths.log, rows)
-                bar.update()
-                recent = [r["return"] for r in rows[-20:]]
-                bar.set_postfix(return_=f"{episode_return:.0f}", mean20=f"{np.mean(recent):.0f}",
-                                eps=f"{epsilon:.2f}", steps_s=f"{env_steps / (time.perf_counter() - t0):.0f}",
-                                refresh=False)  # fmt: skip
-                if stop_now or episode >= config.episodes:
-                    break
-            if stop_now:
-                break
-    bar.close()
-
-    last_checkpoint = paths.checkpoint(episode)
-    if episode not in checkpoints:  # a final checkpoint: a stopped run loses nothing
-        checkpoints.append(episode)
-        save_checkpoint(last_checkpoint, agent, progress_state(epsilon_at(config, env_steps, episode)))
-    write_log(paths.log, rows)
-    fig = plot_rewards(rows, threshold, checkpoints, best_episode)
-    atomic_write(paths.plot, fig.savefig)
-    for e in envs + eval_envs + confirm_envs:
-        e.close()
-    return TrainResult(rows, best_eval, best_episode, solved_step, stop.signal, last_checkpoint)
+        note = restore(run, log, Path(resume))
+        if note:
+            log.say(note)
+    with log.stopping_on_signals():
+        train(run, log)
+    log.last_checkpoint = log.finish(run)
+    run.envs.close()
+    return log
 
 
-def load_state(checkpoint: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict]:
-    """The resume state saved beside a checkpoint: its arrays and its progress record."""
-    checkpoint = Path(checkpoint)
+# --------------------------------------------------------------------------------------
+# Saving and resuming. Every file is written to a temporary name in its folder and then
+# renamed over the target, so an interrupted save never leaves a half-written file.
+# A checkpoint is NAME.keras (the Q-network, plain Keras) and NAME.state.npz beside it:
+# arrays and one JSON record, never pickle, holding everything the next step depends on.
+# --------------------------------------------------------------------------------------
+def atomic_write(path: Path, write) -> None:
+    """Call write(temporary_path), then move the result to `path` in one step (os.replace)."""
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")  # the same suffix: Keras checks it
+    try:
+        write(str(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def state_path(checkpoint: Path) -> Path:
+    return checkpoint.with_suffix(".state.npz")
+
+
+def env_snapshot(run: Run) -> tuple[list[dict], np.ndarray] | None:
+    """Each env's own state mid-episode (classic-control envs keep it in `.state`), or None."""
+    snapshot = []
+    for i, env in enumerate(run.envs.unwrapped.envs):
+        core = env.unwrapped
+        if not isinstance(getattr(core, "state", None), np.ndarray):
+            return None
+        limit = next(w for w in _wrappers(env) if isinstance(w, gym.wrappers.TimeLimit))
+        snapshot.append({"state": core.state.tolist(), "elapsed_steps": limit._elapsed_steps,
+                         "steps_beyond_terminated": getattr(core, "steps_beyond_terminated", None),
+                         "rng": core.np_random.bit_generator.state, "return": float(run.envs.episode_returns[i]),
+                         "length": int(run.envs.episode_lengths[i])})  # fmt: skip
+    return snapshot, run.states
+
+
+def _wrappers(env: gym.Env):
+    while isinstance(env, gym.Wrapper):
+        yield env
+        env = env.env
+
+
+def restore_envs(run: Run, snapshot: list[dict], states: np.ndarray) -> None:
+    for i, (env, saved) in enumerate(zip(run.envs.unwrapped.envs, snapshot, strict=True)):
+        core = env.unwrapped
+        core.state = np.array(saved["state"])
+        if saved["steps_beyond_terminated"] is not None:
+            core.steps_beyond_terminated = saved["steps_beyond_terminated"]
+        core.np_random.bit_generator.state = saved["rng"]
+        next(w for w in _wrappers(env) if isinstance(w, gym.wrappers.TimeLimit))._elapsed_steps = saved["elapsed_steps"]
+        run.envs.episode_returns[i], run.envs.episode_lengths[i] = saved["return"], saved["length"]
+    run.states = states.astype(run.states.dtype)
+
+
+def save_checkpoint(path: Path, run: Run, log: RunLog) -> None:
+    """Write `path` and its resume state beside it."""
+    agent, memory = run.agent, run.memory
+    arrays = {f"target_{i}": w for i, w in enumerate(agent.target_network.get_weights())}
+    arrays |= {f"optimizer_{i}": v.numpy() for i, v in enumerate(agent.optimizer.variables)}
+    if memory.transitions:  # the replay memory, oldest first
+        fields = [np.array(column) for column in zip(*memory.transitions)]
+        arrays |= {f"memory_{name}": field for name, field in zip(Transition._fields, fields)}
+    snapshot = env_snapshot(run)
+    if snapshot is not None:
+        arrays["env_observations"] = snapshot[1]
+    record = {"config": dataclasses.asdict(run.config), "env_steps": run.env_steps, "episodes": run.episodes,
+              "loss": run.loss, "mean_q": run.mean_q, "exploration_rng": run.rng.bit_generator.state,
+              "replay_rng": memory.rng.bit_generator.state, "envs": snapshot and snapshot[0],
+              "log": log.state()}  # fmt: skip
+    arrays["record"] = np.array(json.dumps(record))
+
+    def write_state(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+    atomic_write(state_path(path), write_state)
+    atomic_write(path, agent.q_network.save)
+
+
+def load_state(checkpoint: Path) -> tuple[dict[str, np.ndarray], dict]:
+    """The arrays and the JSON record saved beside a checkpoint."""
     sidecar = state_path(checkpoint)
     if not checkpoint.is_file():
         raise ValueError(f"checkpoint {checkpoint} does not exist.")
     if not sidecar.is_file():
         raise ValueError(f"{checkpoint} has no {sidecar.name} beside it: it can be played, not resumed.")
     try:
-        with np.load(sidecar) as state:
+        with np.load(sidecar, allow_pickle=False) as state:
             arrays = {name: state[name] for name in state.files}
-        return arrays, json.loads(str(arrays.pop("progress")))
+        return arrays, json.loads(str(arrays.pop("record")))
     except Exception:
         raise ValueError(f"{sidecar} is not a resume state written by this script.") from None
 
 
-def resume_config(checkpoint: str | os.PathLike) -> Config:
-    """The configuration a checkpoint was trained with."""
-    saved = load_state(checkpoint)[1]["config"]
+def resume_config(checkpoint: str | os.PathLike) -> Settings:
+    """The settings a checkpoint was trained with."""
+    saved = load_state(Path(checkpoint))[1]["config"]
     try:
-        return Config(**{**saved, "hidden_units": tuple(saved["hidden_units"])})
+        return Settings(**{**saved, "hidden_units": tuple(saved["hidden_units"])})
     except TypeError:
         raise ValueError(f"{state_path(Path(checkpoint))} holds settings this script does not know.") from None
 
 
-def restore(agent: DQN, checkpoint: str | os.PathLike, env: gym.Env) -> dict:
-    """Load what save_checkpoint wrote into `agent`; return the saved progress record."""
-    arrays, progress = load_state(checkpoint)
-    q_network = load_q_network(checkpoint, env)
+def restore(run: Run, log: RunLog, checkpoint: Path) -> str | None:
+    """Load a checkpoint into a fresh run and its log; returns a note if the episodes restart."""
+    arrays, record = load_state(checkpoint)
+    agent = run.agent
     try:
-        agent.q_network.set_weights(q_network.get_weights())
+        agent.q_network.set_weights(load_q_network(checkpoint, make_env(run.config.env_id)).get_weights())
         agent.target_network.set_weights([arrays[f"target_{i}"] for i in range(len(agent.target_network.weights))])
         for i, variable in enumerate(agent.optimizer.variables):
             if variable is not agent.optimizer.learning_rate:  # a --learning-rate given now wins
                 variable.assign(arrays[f"optimizer_{i}"])
-    except (KeyError, ValueError):
-        raise ValueError(f"cannot resume from {checkpoint}: its saved state does not fit this network.") from None
-    return progress
+        memory = [arrays[f"memory_{name}"] for name in Transition._fields] if "memory_state" in arrays else []
+        run.memory.transitions.extend(Transition(*row) for row in zip(*memory))
+        run.rng.bit_generator.state = record["exploration_rng"]
+        run.memory.rng.bit_generator.state = record["replay_rng"]
+        run.env_steps, run.episodes = record["env_steps"], record["episodes"]
+        run.loss, run.mean_q = record["loss"], record["mean_q"]
+        log.load(record["log"], run)
+        snapshot = record["envs"]
+        if snapshot and len(snapshot) == run.config.num_envs:
+            restore_envs(run, snapshot, arrays["env_observations"])
+            return None
+    except (KeyError, ValueError, TypeError):
+        raise ValueError(f"cannot resume from {checkpoint}: its saved state does not fit this run.") from None
+    return f"note: the episodes in progress at {checkpoint.name} could not be restored; they restart."
+
+
+def load_q_network(path: str | os.PathLike, env: gym.Env | None = None) -> keras.Model:
+    """Load a .keras Q-network safely (no embedded code runs) and check that it fits `env`."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint {path} does not exist.")
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{path} is not a Keras model file (.keras).")
+    try:
+        model = keras.models.load_model(path, compile=False, safe_mode=True)
+    except Exception as error:
+        if "safe_mode" in str(error):
+            raise ValueError(f"{path} carries code (a Lambda layer); refusing to run it.") from None
+        raise ValueError(f"{path} is not a loadable Keras model ({type(error).__name__}).") from None
+    if env is not None:
+        obs_dim, n_actions = env.observation_space.shape[0], int(env.action_space.n)
+        if model.input_shape[1:] != (obs_dim,) or model.output_shape[1:] != (n_actions,):
+            raise ValueError(
+                f"{path} maps {model.input_shape[1:]} to {model.output_shape[1:]}, but "
+                f"{env.spec.id} needs ({obs_dim},) to ({n_actions},)."
+            )
+    return model
+
+
+def write_log(path: Path, rows: list[dict]) -> None:
+    def write(tmp):
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, LOG_FIELDS)
+            writer.writeheader()
+            writer.writerows(rows)
+
+    atomic_write(path, write)
+
+
+def plot_rewards(rows: list[dict], threshold: float | None, checkpoints: list[int], best_episode, x: str = "episode"):
+    """The training curve: returns, rolling mean, greedy evaluations, threshold, checkpoints."""
+    from matplotlib.figure import Figure  # imported here: only needed once training is done
+
+    xs = np.array([r[x] for r in rows])
+    returns = np.array([r["return"] for r in rows], dtype=float)
+    window = 20
+    rolling = np.array([returns[max(0, i - window + 1) : i + 1].mean() for i in range(len(returns))])
+    evals = [(r[x], r["eval_return"], r["episode"]) for r in rows if r["eval_return"] != ""]
+    fig = Figure(figsize=(9, 4.5), layout="constrained")
+    ax = fig.subplots()
+    ax.plot(xs, returns, color="tab:blue", alpha=0.3, lw=1, label="return per episode")
+    ax.plot(xs, rolling, color="tab:blue", lw=2, label=f"rolling mean ({window} episodes)")
+    if evals:
+        ax.plot([e[0] for e in evals], [e[1] for e in evals], "o-", color="tab:orange", ms=4, lw=1,
+                label="greedy evaluation (mean)")  # fmt: skip
+    if threshold is not None:
+        ax.axhline(threshold, color="tab:green", ls="--", lw=1, label=f"solved ({threshold:g})")
+    marks = [r[x] for r in rows if r["episode"] in set(checkpoints)]
+    if marks:
+        ax.plot(marks, np.full(len(marks), ax.get_ylim()[0]), "|", color="gray", ms=12, label="checkpoint")
+    best = [e for e in evals if e[2] == best_episode]
+    if best:
+        ax.plot(best[0][0], best[0][1], "*", color="tab:red", ms=16, label=f"best.keras (episode {best_episode})")
+    ax.set(xlabel=x.replace("_", " "), ylabel="return", title="DQN training")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    return fig
 
 
 # --------------------------------------------------------------------------------------
 # Playing a checkpoint headless (and an optional GIF of the first episode)
 # --------------------------------------------------------------------------------------
-def save_gif(frames: list, path: Path, every: int = 2, scale: float = 0.5) -> None:
-    """Write every `every`-th rgb_array frame, resized by `scale`, as a looping GIF."""
+def save_gif(frames: list, path: Path, fps: float, every: int = 2, scale: float = 0.5) -> None:
+    """Write every `every`-th rgb_array frame, resized by `scale`, as a looping GIF in real time."""
     from PIL import Image  # Pillow comes with matplotlib
 
     images = [Image.fromarray(f) for f in frames[::every]]
     size = (int(images[0].width * scale), int(images[0].height * scale))
     images = [image.resize(size) for image in images]
-    fps = 50 / every  # CartPole advances 0.02 s per step: play it in real time
 
     def write(tmp):
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=1000 / fps, loop=0)
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=1000 * every / fps, loop=0)
 
     atomic_write(path, write)
 
 
-def play(
-    checkpoint: str | None,
-    env_id: str = "CartPole-v1",
-    episodes: int = 10,
-    seed: int = PLAY_SEED,
-    max_steps: int | None = None,
-    gif: str | None = None,
-    echo: Callable[[str], None] = print,
-) -> list[float]:
+def play(checkpoint: str | None, env_id: str = "CartPole-v1", episodes: int = 10, seed: int = PLAY_SEED,
+         max_steps: int | None = None, gif: str | None = None, echo=print) -> list[float]:  # fmt: skip
     """Replay a checkpoint (or the random agent with checkpoint=None) with its greedy policy."""
     if episodes <= 0:
         raise ValueError(f"episodes must be a positive whole number, got {episodes}.")
@@ -868,52 +937,59 @@ def play(
     if checkpoint is None:
         policy = random_policy(int(envs[0].action_space.n), seed)
     else:
-        policy = greedy_policy(load_q_network(checkpoint, envs[0]))
+        model = load_q_network(checkpoint, envs[0])
+        greedy = compile_xla(lambda s: tf.argmax(model(s), axis=-1), tf.TensorSpec(model.input_shape, tf.float32))
+        policy = lambda states: greedy(states).numpy()  # noqa: E731
     frames = [] if gif else None
     returns = run_episodes(policy, envs, seeds, frames)
+    fps = envs[0].metadata.get("render_fps", 50)
     for e in envs:
         e.close()
     for i, (s, r) in enumerate(zip(seeds, returns), 1):
         echo(f"episode {i} (seed {s}): return {r:g}")
     echo(f"mean return {np.mean(returns):.1f} over {episodes} episodes")
     if gif:
-        save_gif(frames, Path(gif))
+        save_gif(frames, Path(gif), fps)
         echo(f"wrote {gif}: the first episode, {len(frames) - 1} steps")
     return returns
 
 
 # --------------------------------------------------------------------------------------
-# Command line: every Config field is a flag of the same name.
+# Command line: every Settings field is a flag of the same name.
 # --------------------------------------------------------------------------------------
 def field_docs(cls) -> dict[str, str]:
     """The docstring under each dataclass field, read from the source (used as --help text)."""
-    docs, previous = {}, None
-    for node in ast.parse(inspect.getsource(cls)).body[0].body:
-        if isinstance(node, ast.AnnAssign):
-            previous = node.target.id
-        elif isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant) and previous:
-            docs[previous], previous = node.value.value, None
+    docs = {}
+    for klass in reversed(cls.__mro__[:-1]):
+        previous = None
+        for node in ast.parse(inspect.getsource(klass)).body[0].body:
+            if isinstance(node, ast.AnnAssign):
+                previous = node.target.id
+            elif isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant) and previous:
+                docs[previous], previous = node.value.value, None
     return docs
 
 
+ALIASES = {"env_id": ["--env"], "steps_per_execution": ["--gradient-steps"]}
+
+
 def add_config_flags(parser: argparse.ArgumentParser) -> None:
-    docs = field_docs(Config)
-    for f in dataclasses.fields(Config):
-        flags = ["--" + f.name.replace("_", "-")] + (["--env"] if f.name == "env_id" else [])
-        help_text = f"{docs.get(f.name, '').rstrip('.')} (default: {getattr(Config(), f.name)})".replace("%", "%%")
+    docs, defaults = field_docs(Settings), Settings()
+    for f in dataclasses.fields(Settings):
+        flags = ["--" + f.name.replace("_", "-"), *ALIASES.get(f.name, [])]
+        help_text = f"{docs.get(f.name, '').rstrip('.')} (default: {getattr(defaults, f.name)})".replace("%", "%%")
         if f.type == "bool":
             parser.add_argument(*flags, action=argparse.BooleanOptionalAction, default=None, help=help_text)
         elif f.name == "hidden_units":
             parser.add_argument(*flags, type=int, nargs="+", default=None, metavar="N", help=help_text)
         else:
             kind = {"int": int, "float": float, "str": str}[f.type]
-            parser.add_argument(*flags, type=kind, default=None, help=help_text)
+            parser.add_argument(*flags, type=kind, default=None, help=help_text, dest=f.name)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description="Deep Q-learning on CartPole-v1 with TensorFlow/Keras.")
     commands = parser.add_subparsers(dest="command", required=True)
-
     t = commands.add_parser(
         "train",
         help="train a DQN",
@@ -928,12 +1004,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--models-dir", help="where checkpoints go (default: models, or the folder of --resume)")
     t.add_argument("--plots-dir", default="plots", help="where the plot and CSV log go (default: plots)")
     t.add_argument("--overwrite", action="store_true", help="replace an earlier run's files in those folders")
-    t.add_argument(
-        "--resume", metavar="CHECKPOINT",
-        help="continue a run from a checkpoint: weights, target network, optimizer, epsilon, counters "
-             "and the CSV carry on (its saved settings apply; flags given override them). The replay "
-             "memory is not saved: it refills from scratch before training continues.",
-    )  # fmt: skip
+    t.add_argument("--resume", metavar="CHECKPOINT",
+                   help="continue a run from any checkpoint it wrote, exactly where it was: weights, target "
+                        "network, optimizer, replay memory, random streams, episodes in progress and the CSV "
+                        "(its saved settings apply; flags given override them)")  # fmt: skip
+    t.add_argument("--tensorboard", metavar="DIR", help="also write TensorBoard scalars to DIR")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     add_config_flags(t)
 
@@ -942,15 +1017,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--random", action="store_true", help="play the random agent instead")
     p.add_argument("--env", default="CartPole-v1", help="environment id (default: CartPole-v1)")
     p.add_argument("--episodes", type=int, default=10, help="episodes to play (default: 10)")
-    p.add_argument("--seed", type=int, default=PLAY_SEED, help=f"seed of the first episode (default: {PLAY_SEED})")
+    p.add_argument("--seed", type=int, default=PLAY_SEED,
+                   help="seed of the first episode (default: the start of a block no training run uses)")  # fmt: skip
     p.add_argument("--max-steps", type=int, help="episode step limit, e.g. 5000 to lift CartPole's 500")
     p.add_argument("--gif", metavar="PATH", help="write an animation of the first episode")
     return parser
 
 
-def config_from_args(args) -> Config:
+def config_from_args(args) -> Settings:
     base = resume_config(args.resume) if args.resume else PRESETS[args.preset]
-    overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if getattr(args, f.name) is not None}
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)}
+    overrides = {name: value for name, value in given.items() if value is not None}
     if "hidden_units" in overrides:
         overrides["hidden_units"] = tuple(overrides["hidden_units"])
     return dataclasses.replace(base, **overrides)
@@ -966,21 +1043,21 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         config = config_from_args(args)
         models_dir = args.models_dir or (Path(args.resume).parent if args.resume else "models")
-        result = train(config, models_dir, args.plots_dir, args.resume, args.overwrite, not args.quiet)
+        log = train_and_save(config, models_dir, args.plots_dir, args.resume, args.overwrite, not args.quiet,
+                             args.tensorboard)  # fmt: skip
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # Ctrl-C while playing or starting up: nothing to save
         return 130
-    paths = RunPaths(Path(models_dir), Path(args.plots_dir))
-    if result.interrupted is not None:
-        name = signal.Signals(result.interrupted).name
-        print(f"stopped by {name}: saved {result.last_checkpoint}, {paths.log} and {paths.plot}")
-        print(f"continue with: python dqn_cartpole.py train --resume {result.last_checkpoint}")
-        return 128 + result.interrupted
-    best = f"best greedy evaluation {result.best_eval:.1f} at episode {result.best_episode}"
-    print(f"done: {len(result.rows)} episodes; {best} -> {paths.best}")
-    print(f"log: {paths.log}  plot: {paths.plot}")
+    if log.signal is not None:
+        print(f"stopped by {signal.Signals(log.signal).name}: saved {log.last_checkpoint}, {log.paths.log} "
+              f"and {log.paths.plot}")  # fmt: skip
+        print(f"continue with: python dqn_cartpole.py train --resume {log.last_checkpoint}")
+        return 128 + log.signal
+    best = f"best greedy evaluation {log.best_eval:.1f} at episode {log.best_episode}"
+    print(f"done: {len(log.rows)} episodes; {best} -> {log.paths.best}")
+    print(f"log: {log.paths.log}  plot: {log.paths.plot}")
     return 0
 
 

@@ -23,14 +23,16 @@ def test_train_writes_checkpoints_best_plot_and_log(tmp_path):
     models, plots = tmp_path / "m", tmp_path / "p"
     result = run_cli("train", *TINY, "--models-dir", str(models), "--plots-dir", str(plots))
     assert result.returncode == 0, result.stderr
-    assert (models / "episode_0010.keras").is_file()
+    assert sorted(models.glob("episode_*.keras"))  # every 10 episodes, and the last
     assert (models / "best.keras").is_file()
     assert (plots / "rewards.png").stat().st_size > 10_000
     rows = read_log(plots)
-    assert {"episode", "env_steps", "return", "epsilon", "loss", "eval_return", "wall_seconds"} <= set(rows[0])
+    assert {"episode", "env_steps", "return", "epsilon", "loss", "mean_q", "eval_return", "wall_seconds"} <= set(
+        rows[0]
+    )
     assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
     assert any(r["eval_return"] for r in rows) and any(not r["eval_return"] for r in rows)
-    assert not list(tmp_path.rglob(".*.tmp*")) and not list(tmp_path.rglob(".episode*"))
+    assert not list(tmp_path.rglob(".*"))  # no temporary file left behind
     # Nothing but our own lines: no TensorFlow start-up log, no traceback.
     assert "I0000" not in result.stderr and "absl" not in result.stderr and "Traceback" not in result.stderr
     assert "done:" in result.stdout
@@ -97,7 +99,7 @@ def start_training(tmp_path, *extra):
                "--models-dir", str(models), "--plots-dir", str(plots), *extra]  # fmt: skip
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
-    while not (models / "episode_0010.keras").exists():  # well inside the training loop
+    while len(list(models.glob("episode_*.keras"))) < 2:  # well inside the training loop
         assert process.poll() is None and time.time() < deadline, process.communicate()
         time.sleep(0.2)
     return process, models, plots
@@ -124,9 +126,9 @@ def test_resume_continues_counters_epsilon_and_log(tmp_path):
     first = read_log(plots)
     checkpoint = models / f"episode_{int(first[-1]['episode']):04d}.keras"
     with np.load(checkpoint.with_suffix(".state.npz")) as state:
-        saved = json.loads(str(state["progress"]))
+        saved = json.loads(str(state["record"]))
         updates = int(state["optimizer_0"])  # Adam's step count
-    assert saved["episode"] == len(first) and updates > 0
+    assert saved["episodes"] == len(first) and updates > 0
 
     more = len(first) + 15
     result = run_cli("train", "--resume", str(checkpoint), "--episodes", str(more), "--quiet",
@@ -134,9 +136,9 @@ def test_resume_continues_counters_epsilon_and_log(tmp_path):
     assert result.returncode == 0, result.stderr
     rows = read_log(plots)
     assert rows[: len(first)] == first  # the CSV continues where it stopped
-    assert [int(r["episode"]) for r in rows] == list(range(1, more + 1))
+    assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1)) and len(rows) >= more
     new = rows[len(first)]
     assert int(new["env_steps"]) > int(first[-1]["env_steps"])  # the step counter carried on
     assert float(new["epsilon"]) <= float(first[-1]["epsilon"]) < 1.0  # and epsilon did not restart
-    with np.load((models / f"episode_{more:04d}.keras").with_suffix(".state.npz")) as state:
+    with np.load((models / f"episode_{len(rows):04d}.keras").with_suffix(".state.npz")) as state:
         assert int(state["optimizer_0"]) >= updates  # Adam's state carried on (exact check: test_update)

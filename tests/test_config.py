@@ -13,10 +13,10 @@ def test_the_article_preset_is_the_tutorials_table():
     assert a.epsilon_schedule == "episode"
     assert (a.gamma, a.memory_size, a.batch_size, a.learning_starts) == (0.95, 10_000, 16, 160)
     assert a.hidden_units == (16, 16, 16, 16) and a.loss == "mse" and a.learning_rate == 0.01
-    assert (a.num_envs, a.train_every, a.gradient_steps) == (1, 1, 1)  # a step after every env step
+    assert (a.num_envs, a.train_every, a.steps_per_execution) == (1, 1, 1)  # a step after every env step
     assert (a.target_sync_every, a.target_tau) == (1, 1.0)  # no separate target network
     assert math.isinf(a.max_grad_norm)
-    a.validate()
+    dqn.check_settings(a)
 
 
 def test_the_article_epsilon_decays_per_episode_to_its_floor():
@@ -35,42 +35,64 @@ def test_the_default_epsilon_falls_linearly_per_step():
 
 
 def test_every_field_has_a_docstring_and_a_flag_of_the_same_name():
-    docs = dqn.field_docs(dqn.Config)
-    names = [f.name for f in dataclasses.fields(dqn.Config)]
+    docs = dqn.field_docs(dqn.Settings)
+    names = [f.name for f in dataclasses.fields(dqn.Settings)]
     assert all(docs.get(name) for name in names)
     help_text = dqn.build_parser()._subparsers._group_actions[0].choices["train"].format_help()
     assert all("--" + name.replace("_", "-") in help_text for name in names)
+    assert "--gradient-steps" in help_text  # the old name of --steps-per-execution still works
 
 
 def test_flags_override_the_preset_and_only_the_flags_given():
-    args = dqn.build_parser().parse_args(["train", "--preset", "article", "--gamma", "0.9", "--hidden-units", "8", "8"])
-    config = dqn.config_from_args(args)
-    assert config.gamma == 0.9 and config.hidden_units == (8, 8)
-    assert dataclasses.replace(config, gamma=0.95, hidden_units=(16,) * 4) == dqn.PRESETS["article"]
+    argv = ["train", "--preset", "article", "--gamma", "0.9", "--hidden-units", "8", "8", "--gradient-steps", "2"]
+    config = dqn.config_from_args(dqn.build_parser().parse_args(argv))
+    assert config.gamma == 0.9 and config.hidden_units == (8, 8) and config.steps_per_execution == 2
+    assert dataclasses.replace(config, gamma=0.95, hidden_units=(16,) * 4, steps_per_execution=1) == dqn.ARTICLE
 
 
 def test_the_article_preset_trains_with_per_episode_epsilon(tmp_path):
     config = dataclasses.replace(dqn.PRESETS["article"], total_steps=600, eval_every=10**6)
-    rows = dqn.train(config, tmp_path / "m", tmp_path / "p", progress=False).rows
+    rows = dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False).rows
     assert len(rows) >= 5 and rows[-1]["loss"] != ""
     for row in rows:  # epsilon while playing episode e is 0.4 * 0.95 ** (e - 1)
         assert row["epsilon"] == pytest.approx(max(0.1, 0.4 * 0.95 ** (row["episode"] - 1)), abs=1e-4)
 
 
-def test_an_early_stop_waits_until_the_larger_check_also_reaches_the_threshold(tmp_path, monkeypatch, capsys):
-    # Scripted greedy returns, one list per call of run_episodes: a 10-episode evaluation
-    # that reaches 475, a 100-episode check that does not (training goes on), then both do.
-    scripted = iter([[500.0] * 3, [400.0] * 100, [100.0] * 3, [490.0] * 3, [480.0] * 100])
+def scripted_evaluations(monkeypatch, results):
+    """Replace the greedy episodes by scripted returns, one list per call of run_episodes."""
+    scripted = iter(results)
     monkeypatch.setattr(dqn, "run_episodes", lambda policy, envs, seeds, frames=None: next(scripted))
-    config = dqn.Config(total_steps=20_000, learning_starts=256, eval_every=400, eval_episodes=3)
-    result = dqn.train(config, tmp_path / "m", tmp_path / "p", progress=False)
-    evaluated = [row for row in result.rows if row["eval_return"] != ""]
+
+
+def test_an_early_stop_waits_until_the_larger_check_also_reaches_the_threshold(tmp_path, monkeypatch, capsys):
+    # A screen that reaches 475, a 100-episode check that does not (training goes on), then both do.
+    scripted_evaluations(monkeypatch, [[500.0] * 3, [400.0] * 100, [100.0] * 3, [490.0] * 3, [480.0] * 100])
+    config = dqn.Settings(total_steps=20_000, learning_starts=256, eval_every=400, eval_episodes=3)
+    log = dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False)
+    evaluated = [row for row in log.rows if row["eval_return"] != ""]
     assert [row["eval_return"] for row in evaluated] == [500.0, 100.0, 490.0]
-    assert result.rows[-1] is evaluated[-1]  # it stopped right after the check that passed
-    assert result.solved_step == evaluated[0]["env_steps"]  # time to solve: the first evaluation >= 475
-    assert (result.best_eval, result.best_episode) == (490.0, evaluated[-1]["episode"])  # the model that passed
+    assert [row["check_return"] for row in evaluated] == [400.0, "", 480.0]
+    assert log.rows[-1] is evaluated[-1]  # it stopped right after the check that passed
+    assert log.screen_step == evaluated[0]["env_steps"]  # the first screen at 475...
+    assert log.solved_step == evaluated[-1]["env_steps"]  # ...but solved is the passed check
+    assert (log.best_eval, log.best_episode) == (490.0, evaluated[-1]["episode"])  # the model that passed
     out = capsys.readouterr().out
-    assert "mean return 400.0, training on" in out and "mean return 480.0, stopping" in out
+    assert "mean return 400.0, training on" in out
+    assert "solved: check over 100 greedy episodes: mean return 480.0 >= 475" in out and "stopping" in out
+    assert out.index("screen:") < out.index("mean return 400.0") < out.index("solved:")
+
+
+def test_once_a_check_passed_a_higher_screen_replaces_best_only_with_a_check_as_good(tmp_path, monkeypatch):
+    # Passed at screen 480 / check 476; later a screen of 500 whose check is 470 must not replace it,
+    # and a screen of 500 whose check is 490 must.
+    screens_and_checks = [[480.0] * 3, [476.0] * 100, [500.0] * 3, [470.0] * 100, [300.0] * 3,
+                          [500.0] * 3, [490.0] * 100]  # fmt: skip
+    scripted_evaluations(monkeypatch, screens_and_checks + [[100.0] * 3] * 100)
+    config = dqn.Settings(total_steps=5000, learning_starts=256, eval_every=400, eval_episodes=3, early_stop=False)
+    saved, save_best = [], dqn.RunLog.save_best
+    monkeypatch.setattr(dqn.RunLog, "save_best", lambda log, *args: saved.append(args[1:]) or save_best(log, *args))
+    dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False)
+    assert saved == [(480.0, 476.0), (500.0, 490.0)]
 
 
 def test_training_on_after_the_check_passes_slows_the_learner_once_and_a_resume_keeps_it(tmp_path, monkeypatch):
@@ -81,13 +103,13 @@ def test_training_on_after_the_check_passes_slows_the_learner_once_and_a_resume_
 
     def run_episodes(policy, envs, seeds, frames=None):
         agent = agents[-1]
-        calls.append((len(envs), (agent.optimizer.learning_rate.numpy(), agent.target_tau.numpy())))  # float32s
+        calls.append((len(envs), (agent.optimizer.learning_rate.numpy(), agent.tau.numpy())))  # float32s
         return next(scripted, [500.0] * len(envs))
 
     monkeypatch.setattr(dqn, "run_episodes", run_episodes)
-    config = dqn.Config(total_steps=4000, learning_starts=256, eval_every=400, eval_episodes=3,
-                        checkpoint_every=5, early_stop=False)  # fmt: skip
-    result = dqn.train(config, tmp_path / "m", tmp_path / "p", progress=False)
+    config = dqn.Settings(total_steps=4000, learning_starts=256, eval_every=400, eval_episodes=3,
+                          checkpoint_every=5, early_stop=False)  # fmt: skip
+    log = dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False)
     fast = (np.float32(config.learning_rate), np.float32(config.target_tau))
     slow = (np.float32(config.solved_learning_rate), np.float32(config.solved_target_tau))
     assert calls[:5] == [(3, fast), (100, fast), (3, fast), (100, fast), (3, slow)]
@@ -95,5 +117,11 @@ def test_training_on_after_the_check_passes_slows_the_learner_once_and_a_resume_
 
     calls.clear()
     more = dataclasses.replace(config, total_steps=config.total_steps + 1000)
-    dqn.train(more, tmp_path / "m", tmp_path / "p", resume=result.last_checkpoint, progress=False)
+    dqn.train_and_save(more, tmp_path / "m", tmp_path / "p", resume=log.last_checkpoint, progress=False)
     assert calls and all(call == (3, slow) for call in calls)
+
+
+def test_a_run_that_ends_on_its_budget_ends_with_an_evaluation_and_a_best_model(tmp_path):
+    config = dqn.Settings(total_steps=1200, learning_starts=256, eval_every=10**6, eval_episodes=2)
+    log = dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False)
+    assert log.rows[-1]["eval_return"] != "" and (tmp_path / "m" / "best.keras").is_file()

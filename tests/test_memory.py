@@ -1,29 +1,40 @@
+"""The replay memory: a deque of transitions, eviction order, batch shapes and dtypes."""
+
 import numpy as np
 import pytest
 
-from dqn_cartpole import ReplayMemory
+from dqn_cartpole import ReplayMemory, Transition
 
 
 def transition(i: int):
     """A transition whose every field encodes i, so a sampled row can be checked field by field."""
-    return np.full(4, i, np.float32), i % 2, float(i), np.full(4, i + 0.5, np.float32), i % 3 == 0
+    return np.full(4, i, np.float32), i % 2, np.full(4, i + 0.5, np.float32), float(i), i % 3 == 0
 
 
 def filled(capacity: int, count: int) -> ReplayMemory:
-    memory = ReplayMemory(capacity, obs_dim=4, seed=0)
+    memory = ReplayMemory(capacity, seed=0)
     for i in range(count):
         memory.store(*transition(i))
     return memory
 
 
+def test_the_memory_is_a_deque_of_printable_transitions():
+    memory = filled(10, 2)
+    first = memory.transitions[0]
+    assert isinstance(first, Transition)
+    assert (first.action, first.reward, first.terminated) == (0, 0.0, True)
+    assert type(first.action) is int and type(first.reward) is float and type(first.terminated) is bool
+    assert "reward=0.0" in repr(first) and "terminated=True" in repr(first)
+
+
 def test_a_full_memory_evicts_the_oldest_transition_first():
     memory = filled(3, 3)
-    assert set(memory.sample(3, batches=100).rewards.ravel()) == {0.0, 1.0, 2.0}
+    assert [t.reward for t in memory.transitions] == [0.0, 1.0, 2.0]
     memory.store(*transition(3))
     assert len(memory) == 3
-    assert set(memory.sample(3, batches=100).rewards.ravel()) == {1.0, 2.0, 3.0}
+    assert [t.reward for t in memory.transitions] == [1.0, 2.0, 3.0]
     memory.store(*transition(4))
-    assert set(memory.sample(3, batches=100).rewards.ravel()) == {2.0, 3.0, 4.0}
+    assert set(memory.sample(3, batches=20).rewards.ravel()) == {2.0, 3.0, 4.0}
 
 
 def test_a_batch_has_one_stacked_array_per_field_with_fixed_dtypes():
@@ -44,7 +55,13 @@ def test_each_sampled_row_keeps_the_fields_of_one_transition_together():
     np.testing.assert_array_equal(batch.terminated, (i % 3 == 0).astype(np.float32))
 
 
-def test_many_batches_come_back_with_a_leading_batch_axis():
+def test_a_mini_batch_never_repeats_a_transition_as_random_sample_does():
+    batch = filled(40, 40).sample(40, batches=5)
+    for rewards in batch.rewards:
+        assert sorted(rewards.tolist()) == [float(i) for i in range(40)]
+
+
+def test_many_batches_come_back_with_a_leading_axis():
     batch = filled(100, 50).sample(8, batches=5)
     assert batch.states.shape == (5, 8, 4)
     assert batch.actions.shape == (5, 8)
