@@ -546,20 +546,20 @@ class RunLog(Bookkeeping):
         self.bar = tqdm(total=config.episodes, disable=not progress, unit="ep", dynamic_ncols=True)
         self.writer = tf.summary.create_file_writer(tensorboard) if tensorboard else None
 
+    SAVED = ("rows", "checkpoints", "best_eval", "best_check", "best_episode", "passed_check", "screen_step",
+             "solved_step", "next_eval")  # fmt: skip
+
     def state(self) -> dict:
         """What resuming needs to carry the log on (JSON)."""
-        names = ("rows", "checkpoints", "best_eval", "best_check", "best_episode", "passed_check",
-                 "screen_step", "solved_step", "next_eval")  # fmt: skip
-        return {name: getattr(self, name) for name in names} | {"wall_seconds": self.seconds()}
+        return {name: getattr(self, name) for name in self.SAVED} | {"wall_seconds": self.seconds()}
 
     def load(self, state: dict, run: Run) -> None:
-        for name, value in state.items():
-            if name != "wall_seconds":
-                setattr(self, name, value)
+        for name in self.SAVED:
+            setattr(self, name, state[name])
         self.started = time.perf_counter() - state["wall_seconds"]
         self.bar.reset(total=self.config.episodes)
         self.bar.update(len(self.rows))
-        if self.passed_check and not self.config.early_stop:  # resuming a run that had passed: keep its small steps
+        if self.passed_check:  # resuming a run that had passed: it goes on with the smaller steps
             self.slow_down(run)
 
     def seconds(self) -> float:
@@ -774,8 +774,9 @@ def save_checkpoint(path: Path, run: Run, log: RunLog) -> None:
     arrays = {f"target_{i}": w for i, w in enumerate(agent.target_network.get_weights())}
     arrays |= {f"optimizer_{i}": v.numpy() for i, v in enumerate(agent.optimizer.variables)}
     if memory.transitions:  # the replay memory, oldest first
-        fields = [np.array(column) for column in zip(*memory.transitions)]
-        arrays |= {f"memory_{name}": field for name, field in zip(Transition._fields, fields)}
+        dtypes = (np.float32, np.int32, np.float32, np.float32, bool)  # those of a sampled Batch
+        columns = zip(Transition._fields, zip(*memory.transitions), dtypes)
+        arrays |= {f"memory_{name}": np.array(column, dtype) for name, column, dtype in columns}
     snapshot = env_snapshot(run)
     if snapshot is not None:
         arrays["env_observations"] = snapshot[1]
@@ -821,14 +822,17 @@ def restore(run: Run, log: RunLog, checkpoint: Path) -> str | None:
     """Load a checkpoint into a fresh run and its log; returns a note if the episodes restart."""
     arrays, record = load_state(checkpoint)
     agent = run.agent
+    with contextlib.closing(make_env(run.config.env_id)) as env:
+        saved_network = load_q_network(checkpoint, env)  # refuses a network made for another env
     try:
-        agent.q_network.set_weights(load_q_network(checkpoint, make_env(run.config.env_id)).get_weights())
+        agent.q_network.set_weights(saved_network.get_weights())
         agent.target_network.set_weights([arrays[f"target_{i}"] for i in range(len(agent.target_network.weights))])
         for i, variable in enumerate(agent.optimizer.variables):
             if variable is not agent.optimizer.learning_rate:  # a --learning-rate given now wins
                 variable.assign(arrays[f"optimizer_{i}"])
         memory = [arrays[f"memory_{name}"] for name in Transition._fields] if "memory_state" in arrays else []
-        run.memory.transitions.extend(Transition(*row) for row in zip(*memory))
+        for row in zip(*memory):
+            run.memory.store(*row)
         run.rng.bit_generator.state = record["exploration_rng"]
         run.memory.rng.bit_generator.state = record["replay_rng"]
         run.env_steps, run.episodes = record["env_steps"], record["episodes"]
