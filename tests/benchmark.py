@@ -1,27 +1,39 @@
-"""Benchmark: our loop against the tutorial's, time to solve, staying solved, memory, a profile.
+"""Benchmark: time to solve over 10 independent seeds, staying solved, our speed against the tutorial's.
 
 Run it on one core, as the README does:
 
     taskset -c 0 python tests/benchmark.py
 
-`taskset -c 0` pins this process and every training run it starts to CPU 0; dqn_cartpole.py
-itself sets TensorFlow's intra- and inter-op thread pools to one thread. Not a test: pytest
-does not collect it, and it takes a few minutes. The profile at the end runs under cProfile,
-which slows Python-level calls (the env steps of evaluation and acting) more than the compiled
-gradient steps: read its shares as upper bounds for the Python parts.
+It prints the tables the README shows and writes plots/seeds.png. Not a test: pytest does
+not collect it, and it takes about 20 minutes. What it runs, in order:
+1. the replay memory's sampling and one compiled update, in isolation;
+2. `train --preset article` as a user runs it (one env, a gradient step per env step,
+   evaluations included) against the tutorial's own loop, and a profile of what dominates;
+3. the default `train`, whole command, side by side with the script of commit 99fdc9d and
+   with this script without its one speed trick (CONCRETE_FUNCTIONS), alternately, seeds 0-4;
+4. for seeds 0-9: env steps and seconds to the passed 100-episode check, best.keras over
+   100 unseen episodes, then the same seed trained on with --no-early-stop for 30,000 env
+   steps after its solve: the share of later evaluations >= 475, the deepest fall from the
+   running best and the longest run of evaluations below 475 (Chan et al., ICLR 2020);
+5. plots/seeds.png: greedy evaluations against env steps for every seed, the default beside
+   --preset article.
 """
 
 import argparse
 import contextlib
+import cProfile
 import csv
+import dataclasses
 import io
 import os
+import pstats
 import random
 import re
 import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from collections import deque
 from pathlib import Path
 from statistics import median
@@ -34,6 +46,8 @@ import numpy as np  # noqa: E402
 import dqn_cartpole as dqn  # noqa: E402
 from dqn_cartpole import keras, layers  # noqa: E402
 
+OLD_COMMIT = "99fdc9d"
+# This script prints "solved:" at the passed check; the script of 99fdc9d printed it at the screen.
 SOLVED = re.compile(r"solved: .* at episode (\d+), env step (\d+), ([\d.]+) s of training")
 
 
@@ -74,187 +88,260 @@ def tutorial_loop(steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def our_loop(total_steps: int) -> float:
-    """Our loop with the tutorial's network and batch size, one gradient step per env step,
-    no evaluation: env steps/s between 5,000 steps (compilation done) and the end."""
-    default = dqn.Config()
-    config = dqn.Config(
-        hidden_units=dqn.ARTICLE.hidden_units,
-        batch_size=dqn.ARTICLE.batch_size,
-        gradient_steps=default.train_every,  # one gradient step per env step
-        total_steps=total_steps,
-        episodes=10**6,
-        eval_every=10**9,
-        checkpoint_every=10**6,
-        early_stop=False,
-    )
-    with tempfile.TemporaryDirectory() as tmp:
-        rows = dqn.train(config, tmp, tmp, progress=False).rows
-    warm = next(r for r in rows if r["env_steps"] >= 5000)
-    return (rows[-1]["env_steps"] - warm["env_steps"]) / (rows[-1]["wall_seconds"] - warm["wall_seconds"])
-
-
-def sampling_vs_update() -> tuple[float, float, float]:
-    """Median microseconds to sample 64 of 50,000 transitions and of one gradient step, and the
-    seconds of the first call of the update, which compiles it."""
-    env = dqn.make_env("CartPole-v1")
+def sampling_and_update() -> tuple[float, float, float]:
+    """Median microseconds to sample the default call's mini-batches from a full memory, and of
+    one gradient step inside a call; the seconds of the first call, which compiles the update."""
     config = dqn.Config()
-    memory = dqn.ReplayMemory(50_000, 4, seed=0)
+    memory = dqn.ReplayMemory(config.memory_size, seed=0)
     rng = np.random.default_rng(0)
-    for _ in range(50_000):
-        memory.store(rng.normal(size=4), rng.integers(2), 1.0, rng.normal(size=4), False)
+    for _ in range(config.memory_size):
+        memory.store(rng.normal(size=4), rng.integers(2), rng.normal(size=4), 1.0, False)
     times = []
-    for _ in range(2000):
+    for _ in range(500):
         t = time.perf_counter()
-        memory.sample(64)
+        batches = memory.sample(config.batch_size, config.steps_per_execution)
         times.append(time.perf_counter() - t)
-    agent = dqn.DQN(env.observation_space, env.action_space, config)
-    batches = memory.sample(config.batch_size, batches=config.gradient_steps)
+    agent = dqn.DQN(4, 2, config)
     start = time.perf_counter()
-    agent.train(batches, batches.states[0, : config.num_envs])  # the first call compiles
+    agent.learn(batches)
     compile_s = time.perf_counter() - start
     calls = []
     for _ in range(200):
         t = time.perf_counter()
-        agent.train(batches, batches.states[0, : config.num_envs])
+        agent.learn(batches)
         calls.append(time.perf_counter() - t)
-    return median(times) * 1e6, median(calls) / config.gradient_steps * 1e6, compile_s
+    return median(times) * 1e6, median(calls) / config.steps_per_execution * 1e6, compile_s
 
 
-def run_training(args: list[str]) -> tuple[str, float | None, int]:
-    """Run `dqn_cartpole.py train ARGS`; return its stdout, the seconds from process start to
-    its 'solved' line (None if it never solved) and its peak resident memory in KiB."""
+def run_command(args: list[str], cwd: Path, script: Path | None = None, plain_calls: bool = False) -> dict:
+    """Run `train ARGS` as a user does; return its stdout, whole-command seconds and solved figures."""
+    if plain_calls:  # this script with its speed trick switched off
+        code = "import sys, dqn_cartpole as d; d.CONCRETE_FUNCTIONS = False; sys.exit(d.main(sys.argv[1:]))"
+        command = [sys.executable, "-c", code]
+    else:
+        command = [sys.executable, str(script or ROOT / "dqn_cartpole.py")]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
     start = time.perf_counter()
-    process = subprocess.Popen(
-        [sys.executable, str(ROOT / "dqn_cartpole.py"), "train", "--quiet", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-    )
-    lines, solved_at = [], None
-    for line in process.stdout:
-        if solved_at is None and line.startswith("solved:"):
-            solved_at = time.perf_counter() - start
-        lines.append(line)
-    _, status, usage = os.wait4(process.pid, 0)
-    process.returncode = os.waitstatus_to_exitcode(status)
-    if process.returncode != 0:
-        raise SystemExit(f"training failed: {' '.join(args)}")
-    return "".join(lines), solved_at, usage.ru_maxrss
+    result = subprocess.run([*command, "train", "--quiet", *args], cwd=cwd, env=env, capture_output=True, text=True)
+    seconds = time.perf_counter() - start
+    if result.returncode != 0:
+        raise SystemExit(f"training failed: {' '.join(args)}\n{result.stderr[-2000:]}")
+    return {"stdout": result.stdout, "seconds": seconds}
 
 
-def evaluations(log: Path) -> list[tuple[int, float]]:
-    with open(log, newline="") as f:
-        return [(int(r["env_steps"]), float(r["eval_return"])) for r in csv.DictReader(f) if r["eval_return"]]
+def read_log(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
 
 
-def profile_default_run() -> tuple[float, list[tuple[str, float]]]:
-    """cProfile one default training run (seed 0): seconds in train() and the share of its parts."""
-    import cProfile
-    import pstats
+def evaluations(rows: list[dict]) -> list[tuple[int, float]]:
+    return [(int(r["env_steps"]), float(r["eval_return"])) for r in rows if r["eval_return"]]
 
+
+def staying_solved(later: list[float], threshold: float = 475) -> tuple[float, float, int]:
+    """Share of evaluations >= threshold, deepest fall from the running best, longest run below."""
+    share = sum(r >= threshold for r in later) / len(later)
+    best, deepest, run, longest = -np.inf, 0.0, 0, 0
+    for r in later:
+        best = max(best, r)
+        deepest = max(deepest, best - r)
+        run = run + 1 if r < threshold else 0
+        longest = max(longest, run)
+    return share, deepest, longest
+
+
+def profile_article_run(steps: int) -> tuple[float, float, list[tuple[str, float]]]:
+    """cProfile `--preset article` in-process: env steps/s under the profiler and the share of its parts."""
     parts = [
-        ("compiled gradient steps, and the next step's greedy actions (DQN.train)", dqn.DQN.train),
-        ("greedy evaluations (run_episodes)", dqn.run_episodes),
-        ("acting (select_actions)", dqn.select_actions),
+        ("compiled gradient steps (DQN.learn)", dqn.DQN.learn),
+        ("acting: greedy calls (select_actions)", dqn.select_actions),
+        ("greedy evaluations and checks (run_episodes)", dqn.run_episodes),
+        ("env steps (SyncVectorEnv.step)", dqn.gym.vector.SyncVectorEnv.step),
         ("replay sampling", dqn.ReplayMemory.sample),
         ("replay storing", dqn.ReplayMemory.store),
         ("checkpoints", dqn.save_checkpoint),
-        ("reward plot", dqn.plot_rewards),
     ]
+    config = dataclasses.replace(dqn.ARTICLE, total_steps=steps, early_stop=False)
     profiler = cProfile.Profile()
-    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):  # its own lines
-        profiler.runcall(dqn.train, dqn.Config(), tmp, tmp, progress=False)
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
+        profiler.runcall(dqn.train_and_save, config, tmp, tmp, progress=False)
     stats = pstats.Stats(profiler).stats
 
-    def seconds(function) -> float:  # cumulative time, keyed the way cProfile keys functions
+    def seconds(function) -> float:
         code = function.__code__
         return stats.get((code.co_filename, code.co_firstlineno, code.co_name), (0, 0, 0, 0.0))[3]
 
     total = seconds(dqn.train)
-    return total, [(label, seconds(function) / total) for label, function in parts]
+    return total, steps / total, [(label, seconds(function) / total) for label, function in parts]
+
+
+def side_by_side(seeds: list[int], tmp: Path, old_script: Path) -> dict:
+    """The default train, whole command: this script, the old one, this one without the trick."""
+    times = {"new": {}, "old": {}, "plain": {}}
+    for seed in seeds:
+        for kind in ("new", "old", "plain"):  # alternately, so drift on the machine hits all three alike
+            out = tmp / f"{kind}{seed}"
+            out.mkdir()
+            args = ["--seed", str(seed), "--models-dir", "m", "--plots-dir", "p"]
+            result = run_command(args, out, old_script if kind == "old" else None, plain_calls=kind == "plain")
+            times[kind][seed] = result | {"dir": out}
+    return times
+
+
+def curves(rows_by_seed: dict[int, list[dict]], grid: np.ndarray) -> np.ndarray:
+    """Each seed's greedy evaluations, held from one evaluation to the next, on a common grid."""
+    lines = []
+    for rows in rows_by_seed.values():
+        steps, values = zip(*evaluations(rows))
+        index = np.searchsorted(np.array(steps), grid, side="right") - 1
+        lines.append(np.where(index >= 0, np.array(values)[np.clip(index, 0, None)], np.nan))
+    return np.array(lines)
+
+
+def plot_seeds(default_rows: dict, article_rows: dict, path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(11, 4.2), layout="constrained")
+    axes = fig.subplots(1, 2, sharey=True)
+    for ax, (title, rows_by_seed, color) in zip(axes, [
+        ("default settings", default_rows, "tab:blue"), ("--preset article", article_rows, "tab:orange")]):  # fmt: skip
+        end = max(int(rows[-1]["env_steps"]) for rows in rows_by_seed.values())
+        grid = np.arange(0, end + 1, 250)
+        lines = curves(rows_by_seed, grid)
+        for rows in rows_by_seed.values():
+            ax.plot(*zip(*evaluations(rows)), color=color, lw=0.7, alpha=0.45)
+        with warnings.catch_warnings(action="ignore", category=RuntimeWarning):  # grid points before any evaluation
+            ax.plot(grid, np.nanmedian(lines, axis=0), color=color, lw=2.5, label=f"median of {len(lines)} seeds")
+        ax.axhline(475, color="tab:green", ls="--", lw=1, label="solved (475)")
+        ax.set(title=title, xlabel="env steps")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+    axes[0].set_ylabel("greedy evaluation return (10 episodes)")
+    fig.suptitle("DQN on CartPole-v1: one thin line per seed (0-9)")
+    fig.savefig(path, dpi=110)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
+    parser.add_argument("--side-by-side-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--stay-steps", type=int, default=30_000)
+    parser.add_argument("--article-steps", type=int, default=20_000, help="budget of the article preset's runs")
     parser.add_argument("--tutorial-steps", type=int, default=60)
-    parser.add_argument("--repeats", type=int, default=3, help="timed runs per seed; their median is reported")
     args = parser.parse_args()
-    cpus = sorted(os.sched_getaffinity(0))
-    print(f"CPUs this process may use: {cpus}; TensorFlow threads: intra 1, inter 1")
+    print(f"CPUs this process may use: {sorted(os.sched_getaffinity(0))}; TensorFlow threads: intra 1, inter 1")
 
-    sample_us, step_us, compile_s = sampling_vs_update()
-    print(
-        f"\nsample 64 of 50,000 transitions: {sample_us:.0f} us; one gradient step of the default config "
-        f"(batch {dqn.Config().batch_size}, {dqn.Config().gradient_steps} per call): {step_us:.0f} us; "
-        f"the first call, which compiles the update: {compile_s:.1f} s"
-    )
+    sample_us, step_us, compile_s = sampling_and_update()
+    c = dqn.Config()
+    print(f"\nsample {c.steps_per_execution} mini-batches of {c.batch_size} from {c.memory_size:,} transitions: "
+          f"{sample_us:.0f} us; one gradient step inside a call of {c.steps_per_execution}: {step_us:.0f} us; "
+          f"the first call, which compiles the update: {compile_s:.1f} s")  # fmt: skip
 
-    ours = our_loop(30_000)
-    theirs = tutorial_loop(args.tutorial_steps)
-    print("\n| loop (article network and batch 16, 1 gradient step per env step) | env steps/s |")
-    print("| --- | ---: |")
-    print(f"| tutorial's: predict per action, predict x2 + fit per step | {theirs:.1f} |")
-    print(f"| ours: compiled update, {dqn.Config().num_envs} envs per network call | {ours:.0f} |")
-    print(f"| ratio | {ours / theirs:.0f}x |")
-
-    results, peak = [], 0
     with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        # 2. The article preset as a user runs it, against the tutorial's loop.
+        theirs = tutorial_loop(args.tutorial_steps)
+        rates = {}
+        for kind in ("new", "plain", "new2", "plain2"):  # alternately, twice
+            article = tmp / f"article_speed_{kind}"
+            article.mkdir()
+            run_command(["--preset", "article", "--no-early-stop", "--total-steps", "10000", "--models-dir", "m",
+                         "--plots-dir", "p"], article, plain_calls=kind.startswith("plain"))  # fmt: skip
+            rows = read_log(article / "p" / "training_log.csv")
+            rates[kind] = int(rows[-1]["env_steps"]) / float(rows[-1]["wall_seconds"])
+        ours, plain = max(rates["new"], rates["new2"]), max(rates["plain"], rates["plain2"])
+        print("\n| loop (the article's network, batch 16, one gradient step per env step) | env steps/s |")
+        print("| --- | ---: |")
+        print(f"| the tutorial's: predict per action, predict x2 + fit per step | {theirs:.1f} |")
+        print(f"| ours: `train --preset article --no-early-stop --total-steps 10000`, evaluations included | "
+              f"{ours:.0f} |")  # fmt: skip
+        print(f"| ratio | {ours / theirs:.0f}x |")
+        print(f"without concrete functions: {plain:.0f} env steps/s (the better of two runs each)")
+        total, profiled_rate, shares = profile_article_run(8000)
+        print(f"\nwhat dominates --preset article (cProfile of 8,000 env steps, {total:.1f} s in train(), "
+              f"{profiled_rate:.0f} env steps/s under the profiler):")  # fmt: skip
+        for label, share in shares:
+            print(f"  {share:4.0%}  {label}")
+
+        # 3. Side by side with the old script, and without the speed trick.
+        old_script = tmp / "dqn_cartpole_old.py"
+        old_script.write_text(subprocess.run(["git", "show", f"{OLD_COMMIT}:dqn_cartpole.py"], cwd=ROOT,
+                                             capture_output=True, text=True, check=True).stdout)  # fmt: skip
+        times = side_by_side(args.side_by_side_seeds, tmp, old_script)
+        print(f"\ndefault `train`, whole command (s), seeds {args.side_by_side_seeds}, run alternately:")
+        print("| seed | this script | script of " + OLD_COMMIT + " | without concrete functions |")
+        print("| ---: | ---: | ---: | ---: |")
+        for seed in args.side_by_side_seeds:
+            cells = " | ".join(f"{times[kind][seed]['seconds']:.1f}" for kind in ("new", "old", "plain"))
+            print(f"| {seed} | {cells} |")
+        med = {k: median(v["seconds"] for v in times[k].values()) for k in times}
+        print(f"| median | {med['new']:.1f} | {med['old']:.1f} | {med['plain']:.1f} |")
+        print(f"this script / {OLD_COMMIT}: {med['new'] / med['old']:.2f}x (target <= 1.15x)")
+        print(f"without concrete functions: {med['plain']:.1f} s, {med['plain'] / med['new']:.2f}x this script's "
+              "median: the trick saves that")  # fmt: skip
+
+        # 4. Ten independent seeds: time to solve, best.keras, staying solved.
+        results, stay_rows = [], {}
         for seed in args.seeds:
-            # This machine's timings wander by a second or more from run to run: time each
-            # seed several times and keep the medians. A seed must take the same steps each time.
-            runs = []
-            for repeat in range(args.repeats):
-                out = Path(tmp) / f"solve{seed}_{repeat}"
-                stdout, from_start, rss = run_training(["--seed", str(seed), "--models-dir", str(out),
-                                                        "--plots-dir", str(out)])  # fmt: skip
-                peak = max(peak, rss)
-                runs.append((SOLVED.search(stdout), from_start))
-            steps = {int(match.group(2)) if match else None for match, _ in runs}
-            if len(steps) > 1:
-                raise SystemExit(f"seed {seed} solved at different env steps in repeated runs: {steps}")
-            step = steps.pop()
-            if step is None:
-                results.append((seed, None, None, None, None, None))
+            if seed in times["new"]:
+                solve = times["new"][seed]
+            else:
+                out = tmp / f"new{seed}"
+                out.mkdir()
+                solve = run_command(["--seed", str(seed), "--models-dir", "m", "--plots-dir", "p"], out) | {"dir": out}
+            match = SOLVED.search(solve["stdout"])
+            if match is None:
+                results.append({"seed": seed})
                 continue
-            from_start = median(seconds for _, seconds in runs)
-            training = median(float(match.group(3)) for match, _ in runs)
-            out = Path(tmp) / f"solve{seed}_0"
-            held = float(np.mean(dqn.play(str(out / "best.keras"), episodes=100, echo=lambda line: None)))
-            out = Path(tmp) / f"stay{seed}"
-            budget = str(step + args.stay_steps)
-            _, _, rss = run_training(["--seed", str(seed), "--no-early-stop", "--total-steps", budget,
-                                      "--models-dir", str(out), "--plots-dir", str(out)])  # fmt: skip
-            peak = max(peak, rss)
-            later = [r for s, r in evaluations(out / "training_log.csv") if s > step]
-            stay = sum(r >= 475 for r in later) / len(later)
-            results.append((seed, step, from_start, training, (stay, len(later), min(later)), held))
+            step, training = int(match.group(2)), float(match.group(3))
+            held = float(np.mean(dqn.play(str(solve["dir"] / "m" / "best.keras"), episodes=100, echo=lambda x: None)))
+            out = tmp / f"stay{seed}"
+            out.mkdir()
+            run_command(["--seed", str(seed), "--no-early-stop", "--total-steps", str(step + args.stay_steps),
+                         "--models-dir", "m", "--plots-dir", "p"], out)  # fmt: skip
+            stay_rows[seed] = read_log(out / "p" / "training_log.csv")
+            later = [r for s, r in evaluations(stay_rows[seed]) if s > step]
+            share, fall, longest = staying_solved(later)
+            results.append({"seed": seed, "step": step, "whole": solve["seconds"], "training": training, "held": held,
+                            "share": share, "count": len(later), "fall": fall, "longest": longest})  # fmt: skip
 
-    print(f"\n| seed | env steps to solve | s from process start | s of training | "
-          f"later evaluations >= 475 (next {args.stay_steps:,} steps) | lowest later | "
-          "best.keras, 100 unseen episodes |")  # fmt: skip
-    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
-    for seed, step, from_start, training, stay, held in results:
-        if step is None:
-            print(f"| {seed} | not solved | | | | | |")
-        else:
-            share, count, lowest = stay
-            print(f"| {seed} | {step:,} | {from_start:.1f} | {training:.1f} | {share:.0%} of {count} | {lowest:.0f} "
-                  f"| {held:.1f} |")  # fmt: skip
-    solved = [r for r in results if r[1] is not None]
-    if solved:
-        print(f"| median | {median(r[1] for r in solved):,.0f} | {median(r[2] for r in solved):.1f} | "
-              f"{median(r[3] for r in solved):.1f} | {median(r[4][0] for r in solved):.0%} | | "
-              f"{median(r[5] for r in solved):.1f} |")  # fmt: skip
-    print(f"\nseconds: the median of {args.repeats} runs of each seed, which took the same env steps every time")
-    print(f"solved {len(solved)} of {len(results)} seeds; peak resident memory {peak / 1024:.0f} MiB")
+        print(f"\n| seed | env steps to the passed check | s, whole command | s of training | best.keras, 100 unseen "
+              f"episodes | later evaluations >= 475 (next {args.stay_steps:,} steps) | deepest fall | longest run "
+              "below 475 |")  # fmt: skip
+        print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+        for r in results:
+            if "step" not in r:
+                print(f"| {r['seed']} | not solved | | | | | | |")
+                continue
+            print(f"| {r['seed']} | {r['step']:,} | {r['whole']:.1f} | {r['training']:.1f} | {r['held']:.1f} | "
+                  f"{r['share']:.0%} of {r['count']} | {r['fall']:.0f} | {r['longest']} |")  # fmt: skip
+        solved = [r for r in results if "step" in r]
+        if solved:
 
-    total, shares = profile_default_run()
-    print(f"\ncProfile of one default run (seed 0, early stop): {total:.1f} s in train(), of which")
-    for label, share in shares:
-        print(f"  {share:4.0%}  {label}")
+            def spread(key, fmt):
+                values = [r[key] for r in solved]
+                return f"{format(median(values), fmt)} ({format(min(values), fmt)}-{format(max(values), fmt)})"
+
+            print(f"| median (range) | {spread('step', ',.0f')} | {spread('whole', '.1f')} | "
+                  f"{spread('training', '.1f')} | {spread('held', '.1f')} | {spread('share', '.0%')} | "
+                  f"{spread('fall', '.0f')} | {spread('longest', '.0f')} |")  # fmt: skip
+        print(f"solved {len(solved)} of {len(results)} seeds; the defaults were chosen on seeds 0-4")
+
+        # 5. The picture: every seed's evaluations, the default beside the article preset.
+        article_rows = {}
+        for seed in args.seeds:
+            out = tmp / f"article{seed}"
+            out.mkdir()
+            run_command(["--preset", "article", "--seed", str(seed), "--no-early-stop", "--total-steps",
+                         str(args.article_steps), "--models-dir", "m", "--plots-dir", "p"], out)  # fmt: skip
+            article_rows[seed] = read_log(out / "p" / "training_log.csv")
+        path = ROOT / "plots" / "seeds.png"
+        plot_seeds(stay_rows, article_rows, path)
+        reached = [max(r for _, r in evaluations(rows)) >= 475 for rows in article_rows.values()]
+        finals = [evaluations(rows)[-1][1] for rows in article_rows.values()]
+        print(f"\n--preset article, {args.article_steps:,} env steps, seeds {args.seeds}: an evaluation reached 475 "
+              f"on {sum(reached)} seeds; last evaluations {', '.join(f'{v:.0f}' for v in finals)}")  # fmt: skip
+        print(f"wrote {path.relative_to(ROOT)}")
 
 
 if __name__ == "__main__":
