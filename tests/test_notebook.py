@@ -8,6 +8,7 @@ from conftest import ROOT, SCRIPT
 from nbclient import NotebookClient
 
 NOTEBOOK = ROOT / "notebook.ipynb"
+MAX_SOURCE_LINES = 45  # the longest piece of the script the notebook may show at once
 
 
 def defined_names(source: str) -> set[str]:
@@ -22,6 +23,15 @@ def code_cells(notebook) -> list[str]:
     return [cell.source for cell in notebook.cells if cell.cell_type == "code"]
 
 
+def displayed_sources(outputs) -> list[str]:
+    """The text of every IPython.display.Code the notebook showed (pygments HTML beside plain text)."""
+    return [
+        "".join(o.data["text/plain"])
+        for o in outputs
+        if o.output_type == "display_data" and 'class="highlight"' in "".join(o.data.get("text/html", ""))
+    ]
+
+
 def test_the_notebook_defines_nothing_the_script_defines():
     notebook = nbformat.read(NOTEBOOK, as_version=4)
     in_notebook = set().union(*(defined_names(source) for source in code_cells(notebook)))
@@ -32,13 +42,20 @@ def test_the_notebook_defines_nothing_the_script_defines():
 
 
 def test_the_notebook_runs_top_to_bottom(monkeypatch):
-    monkeypatch.setenv("DQN_NOTEBOOK_QUICK", "1")  # a shorter training run than the committed one
+    monkeypatch.setenv("DQN_NOTEBOOK_QUICK", "1")  # shorter training runs than the committed ones
     monkeypatch.delenv("DISPLAY", raising=False)
     notebook = nbformat.read(NOTEBOOK, as_version=4)
     client = NotebookClient(notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}})
     client.execute()  # raises CellExecutionError on the first cell that fails
     outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
     assert not [o for o in outputs if o.output_type == "error"]
+    assert not ["".join(o.text) for o in outputs if o.output_type == "stream" and o.name == "stderr"]
     images = [o for o in outputs if "image/png" in o.get("data", {}) or "image/gif" in o.get("data", {})]
-    assert len(images) >= 4  # epsilon schedules, reward plot, two animations
-    assert os.path.isfile(ROOT / "plots" / "notebook" / "rewards.png")
+    # epsilon schedules, experiments 1-4 (experiment 3 is plot_rewards' figure), two animations
+    assert len(images) == 7
+    assert os.path.isfile(ROOT / "plots" / "notebook" / "default" / "rewards.png")
+    # the loop is shown in pieces: every piece of source on screen is short, and there are many
+    sources = displayed_sources(outputs)
+    assert len(sources) >= 10
+    assert "def train(" in "".join(sources) and "class ReplayMemory" in "".join(sources)
+    assert max(len(source.splitlines()) for source in sources) <= MAX_SOURCE_LINES
