@@ -25,7 +25,6 @@ import sys
 import time
 import zipfile
 from collections import deque
-from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
@@ -44,8 +43,8 @@ try:
     from keras import layers
 finally:
     os.dup2(_stderr, 2)
-    os.close(_stderr)
-    os.close(_devnull)
+    for _fd in (_stderr, _devnull):
+        os.close(_fd)
 # One thread per pool: the network is tiny, and a run repeats bit for bit.
 tf.config.threading.set_intra_op_parallelism_threads(1)
 tf.config.threading.set_inter_op_parallelism_threads(1)
@@ -56,7 +55,7 @@ tf.config.threading.set_inter_op_parallelism_threads(1)
 
 
 # 1. Configuration: every hyperparameter, each also a command-line flag of the same name.
-@dataclass
+@dataclasses.dataclass
 class Config:
     env_id: str = "CartPole-v1"
     """Gymnasium environment id (needs a 1-D Box observation and Discrete actions)."""
@@ -107,10 +106,9 @@ class Config:
 # 2. The environments: num_envs copies stepped side by side by Gymnasium's vector API.
 def make_envs(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
     """Vectorised envs with same-step autoreset, recording each episode's return and length."""
-    # Same-step autoreset: an env whose episode ends is reset within that step, which returns
-    # the new episode's first observation and puts the true last one in info["final_obs"].
-    # Gymnasium's default (next-step) autoreset is a trap for a replay memory: the step after
-    # an episode ends ignores its action and returns the reset, a transition that never happened.
+    # Same-step autoreset: an env whose episode ends is reset in that same step, which returns the new episode's
+    # first observation and puts the true last one in info["final_obs"]. The default, next-step autoreset, is a
+    # trap for a replay memory: the step after an episode ends ignores its action and returns the reset.
     envs = gym.make_vec(env_id, num_envs, vectorization_mode="sync",
                         vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})  # fmt: skip
     return gym.wrappers.vector.RecordEpisodeStatistics(envs)
@@ -162,11 +160,15 @@ class ReplayMemory:
         if batch_size > len(self):
             raise ValueError(f"cannot sample {batch_size} transitions from a memory holding {len(self)}.")
         picks = [self.rng.choice(len(self), batch_size, replace=False) for _ in range(batches or 1)]
-        rows = [self.transitions[i] for i in np.concatenate(picks)]
-        fields = [np.array(column) for column in zip(*rows)]
+        states, actions, next_states, rewards, terminated = zip(*(self.transitions[i] for i in np.concatenate(picks)))
         shape = (batch_size,) if batches is None else (batches, batch_size)
-        dtypes = (np.float32, np.int32, np.float32, np.float32, np.float32)
-        return Batch(*(f.astype(t).reshape(shape + f.shape[1:]) for f, t in zip(fields, dtypes)))
+        return Batch(  # np.concatenate joins many small arrays far faster than np.array stacks them
+            states=np.concatenate(states).reshape(*shape, -1),
+            actions=np.array(actions, np.int32).reshape(shape),
+            next_states=np.concatenate(next_states).reshape(*shape, -1),
+            rewards=np.array(rewards, np.float32).reshape(shape),
+            terminated=np.array(terminated, np.float32).reshape(shape),
+        )
 
 
 # 4. The Q-network: a state in, one Q-value per action out, so a single forward pass scores
@@ -220,14 +222,14 @@ class DQN:
         dtypes = dict(zip(Batch._fields, (tf.float32, tf.int32, tf.float32, tf.float32, tf.float32)))
         specs = [tf.TensorSpec(state if "states" in name else scalar, dtypes[name]) for name in Batch._fields]
         self._learn = compile_xla(self._gradient_steps, *specs)
-        self._greedy = compile_xla(self._argmax_q, tf.TensorSpec((None, obs_dim), tf.float32))
+        argmax_q = lambda states: tf.argmax(self.q_network(states), axis=-1, output_type=tf.int32)  # noqa: E731
+        self._greedy = compile_xla(argmax_q, tf.TensorSpec((None, obs_dim), tf.float32))
 
     def td_loss(self, batch: Batch):
         """The loss between Q(s, a) of the actions taken and their TD targets."""
+        next_q = self.target_network(batch.next_states)
         # The target is a fixed label, as in supervised learning: no gradient flows into it.
-        targets = tf.stop_gradient(
-            td_targets(batch.rewards, batch.terminated, self.target_network(batch.next_states), self.config.gamma)
-        )
+        targets = tf.stop_gradient(td_targets(batch.rewards, batch.terminated, next_q, self.config.gamma))
         q_taken = tf.gather(self.q_network(batch.states), batch.actions, batch_dims=1)
         return self.loss_fn(targets, q_taken)
 
@@ -246,18 +248,17 @@ class DQN:
         return loss
 
     def _gradient_steps(self, *fields):
-        batches = Batch(*fields)  # each field has a leading axis of steps_per_execution
-        losses = [self.gradient_step(Batch(*(f[k] for f in batches))) for k in range(self.config.steps_per_execution)]
+        batches = Batch(*fields)  # each field has a leading axis: one mini-batch per gradient step
+        steps, total_loss = tf.shape(batches.rewards)[0], tf.constant(0.0)
+        for k in tf.range(steps):  # a loop in the compiled graph, not unrolled: it compiles faster
+            total_loss += self.gradient_step(Batch(*(f[k] for f in batches)))
         mean_q = tf.reduce_mean(tf.reduce_max(self.q_network(batches.states[-1]), axis=-1))
-        return tf.reduce_mean(losses), mean_q
+        return total_loss / tf.cast(steps, tf.float32), mean_q
 
     def learn(self, batches: Batch) -> tuple[float, float]:
         """One compiled call: a gradient step per mini-batch. Returns the mean TD loss and mean max Q."""
         loss, mean_q = self._learn(*batches)
         return float(loss), float(mean_q)
-
-    def _argmax_q(self, states):
-        return tf.argmax(self.q_network(states), axis=-1, output_type=tf.int32)
 
     def greedy_actions(self, states: np.ndarray) -> np.ndarray:
         """argmax_a Q(s, a) for a batch of states, in one compiled call."""
@@ -283,7 +284,7 @@ def select_actions(agent: DQN, states: np.ndarray, epsilon: float, rng: np.rando
 
 
 # 8. The training loop.
-@dataclass
+@dataclasses.dataclass
 class Run:
     """Everything the next training step depends on (what Part 2 saves for an exact resume)."""
 
@@ -300,8 +301,7 @@ class Run:
 
 
 def new_run(config: Config) -> Run:
-    """Envs, agent, memory and random streams of a fresh run, all derived from config.seed."""
-    # Independent streams from one seed: runs with different seeds share none of them.
+    """Envs, agent, memory and random streams of a fresh run: independent streams from one seed."""
     network, replay, exploration, env_starts = np.random.SeedSequence(config.seed).spawn(4)
     keras.utils.set_random_seed(int(network.generate_state(1)[0]))  # the networks' first weights
     envs = make_envs(config.env_id, config.num_envs)
@@ -341,7 +341,7 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
         finished = terminated | truncated  # either way the episode is over
         if finished.any():
             run.episodes += int(finished.sum())
-            stats = info["episode"]  # from RecordEpisodeStatistics
+            stats = info["episode"]  # from RecordEpisodeStatistics: each episode's return "r" and length "l"
             bookkeeping.episodes_finished(run, stats["r"][finished], stats["l"][finished], epsilon)
     return bookkeeping
 
@@ -351,7 +351,7 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
 # checkpoints and an exact resume, the log and plot, playing a saved agent, the command line.
 
 
-@dataclass
+@dataclasses.dataclass
 class Settings(Config):
     """The algorithm's Config plus how a run is evaluated, stopped and checkpointed."""
 
@@ -482,7 +482,7 @@ LOG_FIELDS = ["episode", "env_steps", "return", "length", "epsilon", "loss", "me
               "check_return", "wall_seconds"]  # fmt: skip
 
 
-@dataclass
+@dataclasses.dataclass
 class RunPaths:
     models_dir: Path
     plots_dir: Path
