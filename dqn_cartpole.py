@@ -62,7 +62,7 @@ class Config:
     seed: int = 0
     """One seed from which every random stream of the run is derived."""
     episodes: int = 1000
-    """Most training episodes; training also stops at total_steps, or once solved."""
+    """Most training episodes; training also stops at total_steps, or when the bookkeeping stops it."""
     total_steps: int = 100_000
     """Most environment steps, counted over all parallel environments."""
     num_envs: int = 8
@@ -78,7 +78,7 @@ class Config:
     batch_size: int = 128
     """Transitions per gradient step."""
     learning_starts: int = 1000
-    """Transitions to collect before the first gradient step."""
+    """Transitions to collect before the first gradient step (the tutorial's memory length before training)."""
     train_every: int = 8
     """Environment steps between two calls of the compiled update."""
     steps_per_execution: int = 4
@@ -116,7 +116,7 @@ def make_envs(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
 
 def final_observations(next_states: np.ndarray, info: dict) -> np.ndarray:
     """Where an episode just ended, swap the reset observation back for the true last one."""
-    final, ended = next_states.copy(), info.get("_final_obs", [])
+    final, ended = next_states.copy(), info.get("_final_obs", [])  # "_final_obs": which envs' episodes ended
     for i in np.flatnonzero(ended):
         final[i] = info["final_obs"][i]
     return final
@@ -130,7 +130,7 @@ class Transition(NamedTuple):
     action: int
     next_state: np.ndarray
     reward: float
-    terminated: bool  # True only when the episode really ended (the pole fell), not at a time limit
+    terminated: bool  # the tutorial's `done`: True only if the pole fell or the cart left, not at a time limit
 
 
 class Batch(NamedTuple):  # transitions stacked field by field: one array each, a leading axis per sample
@@ -184,14 +184,15 @@ def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128)) -> ke
 
 # 5. The TD target: regress Q(s, a) towards r + gamma * max_a' Q_target(s', a').
 def td_targets(rewards, terminated, next_q_values, gamma: float):
-    """The bootstrap term is dropped only where s' is terminal. A time-limit truncation is not
-    terminal: the pole was still up, and its next state is worth what any state is worth."""
+    """Drop the bootstrap term only where s' is terminal: a time limit is not, the pole was still up."""
     return rewards + gamma * tf.reduce_max(next_q_values, axis=-1) * (1.0 - terminated)
 
 
-# The one speed trick beyond a compiled update and parallel envs: call the compiled graph
-# directly (a concrete function), skipping tf.function's argument matching on every call,
-# which here costs more than the network itself. The benchmark prints what it saves.
+# 6. The update, as one compiled function. A call into TensorFlow costs hundreds of microseconds, more
+# than this network's arithmetic, so each call does several gradient steps, and XLA compiles it once
+# (fusing the small layers into a few kernels). One speed trick goes further, and lives here alone:
+# calling the compiled graph directly (a concrete function) skips tf.function's argument matching on
+# every call; tests/benchmark.py prints what that saves ("without concrete functions").
 CONCRETE_FUNCTIONS = True
 
 
@@ -204,7 +205,6 @@ def compile_xla(function, *specs: tf.TensorSpec):
     return lambda *arrays: concrete(*(tf.constant(a, s.dtype) for a, s in zip(arrays, specs)))
 
 
-# 6. The update, as one compiled function: steps_per_execution gradient steps per call.
 class DQN:
     """The online Q-network, its target network, the optimiser and the compiled update."""
 
@@ -213,7 +213,7 @@ class DQN:
         self.q_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network.set_weights(self.q_network.get_weights())
-        self.tau = tf.Variable(config.target_tau, trainable=False)  # a variable: Part 2 may lower it
+        self.tau = tf.Variable(config.target_tau, trainable=False)  # a variable: RunLog.slow_down lowers it
         clip = None if math.isinf(config.max_grad_norm) else config.max_grad_norm
         self.optimizer = keras.optimizers.Adam(config.learning_rate, global_clipnorm=clip)
         self.optimizer.build(self.q_network.trainable_variables)
@@ -238,7 +238,7 @@ class DQN:
             loss = self.td_loss(batch)
         gradients = tape.gradient(loss, self.q_network.trainable_variables)
         self.optimizer.apply(gradients, self.q_network.trainable_variables)
-        # The crucial step: the target network trails the online one (a hard copy every C
+        # What keeps DQN stable: the target network trails the online one (a hard copy every C
         # steps, or with tau < 1 a small step towards it), so the regression target does not
         # move with every update. Every target_sync_every steps; in between tau is 0.
         synced = tf.cast(self.optimizer.iterations % self.config.target_sync_every == 0, tf.float32)
@@ -250,7 +250,7 @@ class DQN:
     def _gradient_steps(self, *fields):
         batches = Batch(*fields)  # each field has a leading axis: one mini-batch per gradient step
         steps, total_loss = tf.shape(batches.rewards)[0], tf.constant(0.0)
-        for k in tf.range(steps):  # a loop in the compiled graph, not unrolled: it compiles faster
+        for k in tf.range(steps):  # AutoGraph makes this a tf.while_loop: compiled once, not unrolled
             total_loss += self.gradient_step(Batch(*(f[k] for f in batches)))
         mean_q = tf.reduce_mean(tf.reduce_max(self.q_network(batches.states[-1]), axis=-1))
         return total_loss / tf.cast(steps, tf.float32), mean_q
@@ -333,9 +333,9 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
         # Store `terminated`, not `terminated or truncated`: see td_targets.
         for transition in zip(run.states, actions, final_observations(next_states, info), rewards, terminated):
             run.memory.store(*transition)
-        run.states = next_states
+        run.states = next_states  # where an episode ended, already the next episode's first observation
         run.env_steps += config.num_envs
-        # Learn once per train_every env steps (this step crossed a multiple of it).
+        # Learn once per train_every env steps: when this step crossed a multiple of it (train_every >= num_envs).
         if len(run.memory) >= config.learning_starts and run.env_steps % config.train_every < config.num_envs:
             run.loss, run.mean_q = run.agent.learn(run.memory.sample(config.batch_size, config.steps_per_execution))
         finished = terminated | truncated  # either way the episode is over
@@ -347,10 +347,14 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
 
 
 # ======================================================================================
-# Part 2: around the algorithm. The run's settings, evaluation and the check, the bookkeeping,
-# checkpoints and an exact resume, the log and plot, playing a saved agent, the command line.
-
-
+# Part 2: around the algorithm, in this order:
+#   settings and presets (Settings, ARTICLE, check_settings); evaluation (make_env, env_seeds,
+#   run_episodes); the bookkeeping (RunLog: CSV rows, screen and check, best.keras, checkpoints,
+#   tqdm, TensorBoard, Ctrl-C) and train_and_save; saving and exact resume (save_checkpoint,
+#   restore); the log and plot; play and GIF; the command line (main).
+# --------------------------------------------------------------------------------------
+# Settings of a run, and the tutorial's preset
+# --------------------------------------------------------------------------------------
 @dataclasses.dataclass
 class Settings(Config):
     """The algorithm's Config plus how a run is evaluated, stopped and checkpointed."""
@@ -368,17 +372,20 @@ class Settings(Config):
     solved_target_tau: float = 0.002
     """With --no-early-stop: target_tau from the first passed check on."""
     checkpoint_every: int = 25
-    """Save models/episode_NNNN.keras every this many episodes."""
+    """Save models/episode_NNNN.keras each time the episode count passes a multiple of this."""
 
 
-# The tutorial's settings: one environment, four Dense(16) layers, MSE, Adam at 0.01, a
-# gradient step after every env step, epsilon x0.95 per episode, and no target network
-# (a hard copy after every step is the same as regressing on the network itself).
+# The tutorial's settings, every one written out: 1000 episodes, one environment, four Dense(16)
+# layers, MSE, Adam at 0.01, gamma 0.95, a memory of 10,000 sampled 16 at a time from 160 on, a
+# gradient step after every env step, epsilon 0.4 x0.95 per episode down to 0.1, and no target
+# network (a hard copy after every step is the same as regressing on the network itself). Ours stop
+# at the first passed check; `--preset article --no-early-stop` runs all 1000 episodes as it did.
 ARTICLE = Settings(
-    num_envs=1, hidden_units=(16, 16, 16, 16), learning_rate=0.01, solved_learning_rate=0.01, gamma=0.95,
-    batch_size=16, learning_starts=160, train_every=1, steps_per_execution=1, target_tau=1.0,
-    solved_target_tau=1.0, loss="mse", max_grad_norm=math.inf, epsilon_schedule="episode",
-    epsilon_start=0.4, epsilon_end=0.1, checkpoint_every=10, total_steps=1_000_000,
+    episodes=1000, total_steps=1_000_000, num_envs=1, hidden_units=(16, 16, 16, 16), learning_rate=0.01,
+    gamma=0.95, memory_size=10_000, batch_size=16, learning_starts=160, train_every=1, steps_per_execution=1,
+    target_sync_every=1, target_tau=1.0, loss="mse", max_grad_norm=math.inf, epsilon_schedule="episode",
+    epsilon_start=0.4, epsilon_decay=0.95, epsilon_end=0.1, solved_learning_rate=0.01, solved_target_tau=1.0,
+    checkpoint_every=10,
 )  # fmt: skip
 PRESETS = {"default": Settings(), "article": ARTICLE}
 
@@ -433,6 +440,9 @@ def make_env(env_id: str, render_mode: str | None = None, max_steps: int | None 
     return env
 
 
+# --------------------------------------------------------------------------------------
+# Evaluation: greedy episodes on env seeds of their own
+# --------------------------------------------------------------------------------------
 # Env seeds. Training starts its envs from seeds below 2**32 (new_run); the screen, the
 # check and `play` each draw theirs from a block of their own above it, so no two of them
 # ever start an episode from the same seed, for any run seed.
@@ -539,6 +549,7 @@ class RunLog(Bookkeeping):
         self.solved_step: int | None = None  # the first passed check
         self.next_eval = config.eval_every
         self.signal: int | None = None  # the signal that stopped training, if any
+        self.last_checkpoint: Path | None = None  # written by finish()
         self.started = time.perf_counter()
         # The screen and the check play fixed seeds of their own: a check never replays the screen.
         self.screen = (env_seeds(config.seed, "screen", config.eval_episodes), [])
@@ -585,6 +596,7 @@ class RunLog(Bookkeeping):
             self.next_eval = (run.env_steps // self.config.eval_every + 1) * self.config.eval_every
             self.evaluate(run)
         # Saved last, once this step's bookkeeping is done: a checkpoint resumes exactly from here.
+        # (The episode count passed a multiple of checkpoint_every during this step.)
         if (first - 1) // self.config.checkpoint_every != run.episodes // self.config.checkpoint_every:
             self.save(run, self.paths.checkpoint(run.episodes))
 
@@ -661,12 +673,12 @@ class RunLog(Bookkeeping):
                 tf.summary.scalar("losses/td_loss", row["loss"])
                 tf.summary.scalar("losses/q_values", row["mean_q"])
 
-    def finish(self, run: Run) -> Path:
+    def finish(self, run: Run) -> None:
         """After the loop: an evaluation if the run ended on its budget, the last checkpoint, CSV, plot."""
         if self.signal is None and not (self.rows and self.rows[-1]["eval_return"] != ""):
             self.evaluate(run)  # so every finished run has a best.keras
-        last = self.paths.checkpoint(run.episodes)
-        self.save(run, last)
+        self.last_checkpoint = self.paths.checkpoint(run.episodes)
+        self.save(run, self.last_checkpoint)
         fig = plot_rewards(self.rows, self.threshold, self.checkpoints, self.best_episode)
         atomic_write(self.paths.plot, fig.savefig)
         self.bar.close()
@@ -674,7 +686,6 @@ class RunLog(Bookkeeping):
             env.close()
         if self.writer is not None:
             self.writer.flush()
-        return last
 
     @contextlib.contextmanager
     def stopping_on_signals(self):
@@ -709,7 +720,7 @@ def train_and_save(config: Settings, models_dir="models", plots_dir="plots", res
             log.say(note)
     with log.stopping_on_signals():
         train(run, log)
-    log.last_checkpoint = log.finish(run)
+    log.finish(run)
     run.envs.close()
     return log
 
@@ -830,7 +841,8 @@ def restore(run: Run, log: RunLog, checkpoint: Path) -> str | None:
         for i, variable in enumerate(agent.optimizer.variables):
             if variable is not agent.optimizer.learning_rate:  # a --learning-rate given now wins
                 variable.assign(arrays[f"optimizer_{i}"])
-        memory = [arrays[f"memory_{name}"] for name in Transition._fields] if "memory_state" in arrays else []
+        memory_fields = [f"memory_{name}" for name in Transition._fields]  # absent while the memory was empty
+        memory = [arrays[name] for name in memory_fields] if memory_fields[0] in arrays else []
         for row in zip(*memory):
             run.memory.store(*row)
         run.rng.bit_generator.state = record["exploration_rng"]
