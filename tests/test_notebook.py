@@ -59,3 +59,14 @@ def test_the_notebook_runs_top_to_bottom(monkeypatch):
     assert len(sources) >= 10
     assert "def train(" in "".join(sources) and "class ReplayMemory" in "".join(sources)
     assert max(len(source.splitlines()) for source in sources) <= MAX_SOURCE_LINES
+
+
+def test_the_committed_outputs_show_the_script_as_it_is_now():
+    """A stale committed copy would teach code the script no longer has: re-execute it after a change."""
+    notebook = nbformat.read(NOTEBOOK, as_version=4)
+    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
+    script_lines = {line.strip() for line in SCRIPT.read_text().splitlines()}
+    sources = displayed_sources(outputs)  # some join two pieces, some are dedented methods: compare line by line
+    assert len(sources) >= 10
+    stale = [line for source in sources for line in source.splitlines() if line.strip() not in script_lines]
+    assert not stale, f"re-execute the notebook: these lines changed since its outputs were saved: {stale[:3]}"
