@@ -16,6 +16,7 @@ import ast
 import contextlib
 import csv
 import dataclasses
+import importlib.util
 import inspect
 import json
 import math
@@ -45,9 +46,8 @@ finally:
     os.dup2(_stderr, 2)
     for _fd in (_stderr, _devnull):
         os.close(_fd)
-# One thread per pool: the network is tiny, and a run repeats bit for bit.
-tf.config.threading.set_intra_op_parallelism_threads(1)
-tf.config.threading.set_inter_op_parallelism_threads(1)
+tf.config.threading.set_intra_op_parallelism_threads(1)  # one thread per pool: the network is tiny,
+tf.config.threading.set_inter_op_parallelism_threads(1)  # and a run repeats bit for bit
 
 
 # ======================================================================================
@@ -555,6 +555,8 @@ class RunLog(Bookkeeping):
         self.screen = (env_seeds(config.seed, "screen", config.eval_episodes), [])
         self.check = (env_seeds(config.seed, "check", config.confirm_episodes), [])
         self.bar = tqdm(total=config.episodes, disable=not progress, unit="ep", dynamic_ncols=True)
+        if tensorboard and importlib.util.find_spec("tensorboard") is None:
+            raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard.")
         self.writer = tf.summary.create_file_writer(tensorboard) if tensorboard else None
 
     SAVED = ("rows", "checkpoints", "best_eval", "best_check", "best_episode", "passed_check", "screen_step",

@@ -142,3 +142,14 @@ def test_resume_continues_counters_epsilon_and_log(tmp_path):
     assert float(new["epsilon"]) <= float(first[-1]["epsilon"]) < 1.0  # and epsilon did not restart
     with np.load((models / f"episode_{len(rows):04d}.keras").with_suffix(".state.npz")) as state:
         assert int(state["optimizer_0"]) >= updates  # Adam's state carried on (exact check: test_update)
+
+
+def test_tensorboard_scalars_are_written_when_asked(tmp_path):
+    board = tmp_path / "tb"
+    result = run_cli("train", *TINY, "--models-dir", str(tmp_path / "m"), "--plots-dir", str(tmp_path / "p"),
+                     "--tensorboard", str(board))  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    events = list(board.glob("events.out.tfevents.*"))
+    assert events and events[0].stat().st_size > 1000
+    data = events[0].read_bytes()
+    assert b"charts/episodic_return" in data and b"losses/td_loss" in data and b"charts/SPS" in data

@@ -138,3 +138,15 @@ def test_a_state_that_does_not_fit_is_refused_in_one_line_and_nothing_is_lost(tm
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and expected in err
     assert {path: path.read_bytes() for path in tmp_path.rglob("*") if path.is_file()} == before
+
+
+def test_a_run_resumed_with_another_number_of_envs_restarts_its_episodes_and_keeps_learning(tmp_path, capsys):
+    config = dataclasses.replace(DEFAULT, total_steps=1600, learning_starts=256)
+    log = dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False)
+    iterations = int(np.load(dqn.state_path(log.last_checkpoint))["optimizer_0"])
+    capsys.readouterr()
+    fewer = dataclasses.replace(config, num_envs=4, total_steps=2400)  # train_every 8 is two steps of 4 envs
+    resumed = dqn.train_and_save(fewer, tmp_path / "m", tmp_path / "p", resume=log.last_checkpoint, progress=False)
+    assert "they restart" in capsys.readouterr().out
+    later = int(np.load(dqn.state_path(resumed.last_checkpoint))["optimizer_0"])
+    assert later - iterations == (2400 - 1600) // 8 * 4  # a call of 4 gradient steps every 8 env steps, as before
