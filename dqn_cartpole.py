@@ -755,18 +755,19 @@ def env_snapshot(run: Run) -> tuple[list[dict], np.ndarray] | None:
         core = env.unwrapped
         if not isinstance(getattr(core, "state", None), np.ndarray):
             return None
-        limit = next(w for w in _wrappers(env) if isinstance(w, gym.wrappers.TimeLimit))
-        snapshot.append({"state": core.state.tolist(), "elapsed_steps": limit._elapsed_steps,
+        limit = time_limit(env)
+        snapshot.append({"state": core.state.tolist(), "elapsed_steps": limit and limit._elapsed_steps,
                          "steps_beyond_terminated": getattr(core, "steps_beyond_terminated", None),
                          "rng": core.np_random.bit_generator.state, "return": float(run.envs.episode_returns[i]),
                          "length": int(run.envs.episode_lengths[i])})  # fmt: skip
     return snapshot, run.states
 
 
-def _wrappers(env: gym.Env):
-    while isinstance(env, gym.Wrapper):
-        yield env
+def time_limit(env: gym.Env) -> gym.wrappers.TimeLimit | None:
+    """The TimeLimit wrapper around an env, which counts the steps of the episode in progress."""
+    while isinstance(env, gym.Wrapper) and not isinstance(env, gym.wrappers.TimeLimit):
         env = env.env
+    return env if isinstance(env, gym.wrappers.TimeLimit) else None
 
 
 def restore_envs(run: Run, snapshot: list[dict], states: np.ndarray) -> None:
@@ -776,7 +777,8 @@ def restore_envs(run: Run, snapshot: list[dict], states: np.ndarray) -> None:
         if saved["steps_beyond_terminated"] is not None:
             core.steps_beyond_terminated = saved["steps_beyond_terminated"]
         core.np_random.bit_generator.state = saved["rng"]
-        next(w for w in _wrappers(env) if isinstance(w, gym.wrappers.TimeLimit))._elapsed_steps = saved["elapsed_steps"]
+        if saved["elapsed_steps"] is not None:
+            time_limit(env)._elapsed_steps = saved["elapsed_steps"]
         run.envs.episode_returns[i], run.envs.episode_lengths[i] = saved["return"], saved["length"]
     run.states = states.astype(run.states.dtype)
 
