@@ -54,7 +54,7 @@ tf.config.threading.set_inter_op_parallelism_threads(1)  # and a run repeats bit
 # Part 1: the algorithm, in the tutorial's order.
 
 
-# 1. Configuration: every hyperparameter, each also a command-line flag of the same name.
+# 1. Configuration: every hyperparameter, each also a flag (--target-tau for target_tau). Notebook §10.
 @dataclasses.dataclass
 class Config:
     env_id: str = "CartPole-v1"
@@ -90,7 +90,7 @@ class Config:
     loss: str = "huber"
     """TD loss: 'huber' or 'mse'."""
     max_grad_norm: float = 1.0
-    """Clip each gradient to this global norm ('inf' disables clipping)."""
+    """Rescale the gradients together so that their global norm is at most this ('inf': never)."""
     epsilon_schedule: str = "linear"
     """'linear': epsilon_start to epsilon_end over env steps; 'episode': x epsilon_decay per episode."""
     epsilon_start: float = 1.0
@@ -103,7 +103,7 @@ class Config:
     """Factor applied to epsilon after every episode by the 'episode' schedule."""
 
 
-# 2. The environments: num_envs copies stepped side by side by Gymnasium's vector API.
+# 2. The environments: num_envs copies stepped side by side by Gymnasium's vector API. Notebook §4.
 def make_envs(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
     """Vectorised envs with same-step autoreset, recording each episode's return and length."""
     # Same-step autoreset: an env whose episode ends is reset in that same step, which returns the new episode's
@@ -122,7 +122,7 @@ def final_observations(next_states: np.ndarray, info: dict) -> np.ndarray:
     return final
 
 
-# 3. Experience replay: a bounded memory of transitions, sampled in random mini-batches.
+# 3. Experience replay: a bounded memory of transitions, sampled in random mini-batches. Notebook §5.
 # Training on random old transitions rather than the last few breaks the correlation between
 # consecutive steps that makes Q-learning with a network unstable.
 class Transition(NamedTuple):
@@ -130,10 +130,10 @@ class Transition(NamedTuple):
     action: int
     next_state: np.ndarray
     reward: float
-    terminated: bool  # the tutorial's `done`: True only if the pole fell or the cart left, not at a time limit
+    terminated: bool  # the tutorial's `done`: a real end (CartPole: the pole fell), never a time limit
 
 
-class Batch(NamedTuple):  # transitions stacked field by field: one array each, a leading axis per sample
+class Batch(NamedTuple):  # transitions stacked field by field: shape (batch_size, ...) or (batches, batch_size, ...)
     states: np.ndarray
     actions: np.ndarray
     next_states: np.ndarray
@@ -171,7 +171,7 @@ class ReplayMemory:
         )
 
 
-# 4. The Q-network: a state in, one Q-value per action out, so a single forward pass scores
+# 4. The Q-network (notebook §3): a state in, one Q-value per action out, so a single forward pass scores
 # every action (the architecture of the Atari DQN paper).
 def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128)) -> keras.Model:
     """An MLP from an observation to a linear Q-value for each action."""
@@ -182,13 +182,13 @@ def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128)) -> ke
     return keras.Model(inputs, layers.Dense(n_actions, name="q_values")(x), name="q_network")
 
 
-# 5. The TD target: regress Q(s, a) towards r + gamma * max_a' Q_target(s', a').
+# 5. The TD target: regress Q(s, a) towards r + gamma * max_a' Q_target(s', a'). Notebook §6.
 def td_targets(rewards, terminated, next_q_values, gamma: float):
     """Drop the bootstrap term only where s' is terminal: a time limit is not, the pole was still up."""
     return rewards + gamma * tf.reduce_max(next_q_values, axis=-1) * (1.0 - terminated)
 
 
-# 6. The update, as one compiled function. A call into TensorFlow costs hundreds of microseconds, more
+# 6. The update, as one compiled function (notebook §7). A call into TensorFlow costs hundreds of microseconds, more
 # than this network's arithmetic, so each call does several gradient steps, and XLA compiles it once
 # (fusing the small layers into a few kernels). One speed trick goes further, and lives here alone:
 # calling the compiled graph directly (a concrete function) skips tf.function's argument matching on
@@ -265,7 +265,7 @@ class DQN:
         return self._greedy(states).numpy()
 
 
-# 7. Exploration: epsilon-greedy, with epsilon falling as training goes on.
+# 7. Exploration: epsilon-greedy, with epsilon falling as training goes on. Notebook §8.
 def epsilon_at(config: Config, env_steps: int, episodes: int) -> float:
     """The exploration rate after `env_steps` env steps and `episodes` finished episodes."""
     if config.epsilon_schedule == "episode":  # the tutorial's: a factor per finished episode
@@ -283,7 +283,7 @@ def select_actions(agent: DQN, states: np.ndarray, epsilon: float, rng: np.rando
     return np.where(explore, random_actions, agent.greedy_actions(states))
 
 
-# 8. The training loop.
+# 8. The training loop. Notebook §9.
 @dataclasses.dataclass
 class Run:
     """Everything the next training step depends on (what Part 2 saves for an exact resume)."""
@@ -413,6 +413,10 @@ def check_settings(config: Settings) -> None:
             raise ValueError(f"{name} must be positive, got {getattr(config, name)}.")
     if config.batch_size > min(config.memory_size, config.learning_starts):
         raise ValueError(f"batch_size ({config.batch_size}) cannot exceed memory_size or learning_starts.")
+    if config.learning_starts > config.memory_size:
+        raise ValueError(
+            f"learning_starts ({config.learning_starts}) cannot exceed memory_size ({config.memory_size})."
+        )
     if config.train_every < config.num_envs:
         raise ValueError(f"train_every ({config.train_every}) must be at least num_envs ({config.num_envs}).")
     if config.loss not in ("huber", "mse"):

@@ -5,7 +5,7 @@ Run it on one core, as the README does:
     taskset -c 0 python tests/benchmark.py
 
 It prints the tables the README shows and writes plots/seeds.png. Not a test: pytest does
-not collect it, and it takes about 20 minutes. What it runs, in order:
+not collect it, and it takes about 15 minutes. What it runs, in order:
 1. the replay memory's sampling and one compiled update, in isolation;
 2. `train --preset article` as a user runs it (one env, a gradient step per env step,
    evaluations included) against the tutorial's own loop, and a profile of what dominates;

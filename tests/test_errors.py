@@ -59,6 +59,7 @@ def one_line_error(argv, capsys) -> str:
         (["train", "--gamma", "1"], "gamma must lie in [0, 1), got 1.0"),
         (["train", "--batch-size", "20000", "--memory-size", "10000"], "batch_size (20000) cannot exceed"),
         (["train", "--checkpoint-every", "0"], "checkpoint_every must be a positive"),
+        (["train", "--memory-size", "500"], "learning_starts (1000) cannot exceed memory_size (500)"),
         (["train", "--learning-rate", "0"], "learning_rate must be positive, got 0.0"),
         (["train", "--learning-rate", "-0.001"], "learning_rate must be positive"),
         (["train", "--models-dir", "{d}/a_file/models", "--plots-dir", "{d}/ok"], "cannot write to folder"),
