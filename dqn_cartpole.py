@@ -918,7 +918,8 @@ def plot_rewards(rows: list[dict], threshold: float | None, checkpoints: list[in
                 label="greedy evaluation (mean)")  # fmt: skip
     if threshold is not None:
         ax.axhline(threshold, color="tab:green", ls="--", lw=1, label=f"solved ({threshold:g})")
-    marks = [r[x] for r in rows if r["episode"] in set(checkpoints)]
+    saved = set(checkpoints)
+    marks = [r[x] for r in rows if r["episode"] in saved]
     if marks:
         ax.plot(marks, np.full(len(marks), ax.get_ylim()[0]), "|", color="gray", ms=12, label="checkpoint")
     best = [e for e in evals if e[2] == best_episode]
