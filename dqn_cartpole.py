@@ -73,6 +73,8 @@ class Config:
     """Adam's learning rate: the tutorial's alpha."""
     gamma: float = 0.99
     """Discount factor of future rewards."""
+    double_dqn: bool = False
+    """Double DQN: the online network picks the next action, the target network scores it."""
     memory_size: int = 10_000
     """Replay memory capacity; once full, each new transition evicts the oldest."""
     batch_size: int = 128
@@ -182,10 +184,17 @@ def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128)) -> ke
     return keras.Model(inputs, layers.Dense(n_actions, name="q_values")(x), name="q_network")
 
 
-# 5. The TD target: regress Q(s, a) towards r + gamma * max_a' Q_target(s', a'). Notebook §6.
-def td_targets(rewards, terminated, next_q_values, gamma: float):
-    """Drop the bootstrap term only where s' is terminal: a time limit is not, the pole was still up."""
-    return rewards + gamma * tf.reduce_max(next_q_values, axis=-1) * (1.0 - terminated)
+# 5. The TD target: regress Q(s, a) towards r + gamma * Q_target(s', a'), where a' is the best next action. Notebook §6.
+def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=None):
+    """r + gamma * Q_target(s', a'), the bootstrap term dropped only where s' is terminal (a time limit is not).
+
+    Plain DQN picks a' = argmax Q_target(s', .). Given `next_q_online`, Double DQN picks a' with the
+    online network instead, so one network's lucky overestimate is not both chosen and believed.
+    """
+    chooser = next_q_target if next_q_online is None else next_q_online
+    next_actions = tf.argmax(chooser, axis=-1, output_type=tf.int32)
+    next_values = tf.gather(next_q_target, next_actions, batch_dims=1)  # row i: next_q_target[i, next_actions[i]]
+    return rewards + gamma * next_values * (1.0 - terminated)
 
 
 # 6. The update, as one compiled function (notebook §7). A call into TensorFlow costs hundreds of microseconds, more
@@ -228,8 +237,9 @@ class DQN:
     def td_loss(self, batch: Batch):
         """The loss between Q(s, a) of the actions taken and their TD targets."""
         next_q = self.target_network(batch.next_states)
-        # The target is a fixed label, as in supervised learning: no gradient flows into it.
-        targets = tf.stop_gradient(td_targets(batch.rewards, batch.terminated, next_q, self.config.gamma))
+        next_q_online = self.q_network(batch.next_states) if self.config.double_dqn else None
+        targets = td_targets(batch.rewards, batch.terminated, next_q, self.config.gamma, next_q_online)
+        targets = tf.stop_gradient(targets)  # a fixed label, as in supervised learning: no gradient flows into it
         q_taken = tf.gather(self.q_network(batch.states), batch.actions, batch_dims=1)
         return self.loss_fn(targets, q_taken)
 
@@ -382,10 +392,10 @@ class Settings(Config):
 # at the first passed check; `--preset article --no-early-stop` runs all 1000 episodes as it did.
 ARTICLE = Settings(
     episodes=1000, total_steps=1_000_000, num_envs=1, hidden_units=(16, 16, 16, 16), learning_rate=0.01,
-    gamma=0.95, memory_size=10_000, batch_size=16, learning_starts=160, train_every=1, steps_per_execution=1,
-    target_sync_every=1, target_tau=1.0, loss="mse", max_grad_norm=math.inf, epsilon_schedule="episode",
-    epsilon_start=0.4, epsilon_decay=0.95, epsilon_end=0.1, solved_learning_rate=0.01, solved_target_tau=1.0,
-    checkpoint_every=10,
+    gamma=0.95, double_dqn=False, memory_size=10_000, batch_size=16, learning_starts=160, train_every=1,
+    steps_per_execution=1, target_sync_every=1, target_tau=1.0, loss="mse", max_grad_norm=math.inf,
+    epsilon_schedule="episode", epsilon_start=0.4, epsilon_decay=0.95, epsilon_end=0.1, solved_learning_rate=0.01,
+    solved_target_tau=1.0, checkpoint_every=10,
 )  # fmt: skip
 PRESETS = {"default": Settings(), "article": ARTICLE}
 

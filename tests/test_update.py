@@ -16,6 +16,28 @@ def test_td_target_drops_the_bootstrap_only_on_terminal_states():
     np.testing.assert_allclose(targets, [1.0, 1.0 + 0.9 * 4.0, 0.5 + 0.9 * -1.0])
 
 
+def test_double_dqn_scores_the_online_networks_choice_with_the_target_network():
+    rewards, terminated = np.zeros(2, np.float32), np.zeros(2, np.float32)
+    next_q_target = np.array([[1.0, 3.0], [4.0, 2.0]], np.float32)  # the target network prefers 1, then 0
+    next_q_online = np.array([[5.0, 0.0], [0.0, 5.0]], np.float32)  # the online network prefers 0, then 1
+    plain = td_targets(rewards, terminated, next_q_target, gamma=1.0).numpy()
+    double = td_targets(rewards, terminated, next_q_target, gamma=1.0, next_q_online=next_q_online).numpy()
+    np.testing.assert_allclose(plain, [3.0, 4.0])  # max of the target network
+    np.testing.assert_allclose(double, [1.0, 2.0])  # the target's value of the online argmax, never the online value
+
+
+def test_the_double_dqn_loss_uses_the_online_network_for_the_next_action():
+    plain, double, other = make_agent(double_dqn=False), make_agent(double_dqn=True), make_agent()
+    for agent in (plain, double):  # the same online network, and a target network that differs from it
+        agent.q_network.set_weights(plain.q_network.get_weights())
+        agent.target_network.set_weights(other.q_network.get_weights())
+    batch = fixed_batch()
+    assert float(plain.td_loss(batch)) != float(double.td_loss(batch))
+    double.target_network.set_weights(double.q_network.get_weights())  # one network: the two targets agree
+    plain.target_network.set_weights(plain.q_network.get_weights())
+    np.testing.assert_allclose(float(plain.td_loss(batch)), float(double.td_loss(batch)), rtol=1e-6)
+
+
 def make_agent(**overrides) -> DQN:
     return DQN(4, 2, Config(**overrides))
 
