@@ -5,8 +5,9 @@
     python dqn_cartpole.py play models/cartpole_dqn.keras
     python dqn_cartpole.py play --random              # the random agent, for comparison
 
-Part 1, the algorithm in the tutorial's order, stands on its own: `train(new_run(Config()))`.
-Part 2 is what surrounds it: evaluation, checkpoints, resume, the log and plot, play, the CLI.
+Read Part 1 after the notebook: the algorithm, in the tutorial's order, runnable on its own as
+`train(new_run(Config()))`. Part 2 is reference: evaluation, checkpoints, resume, the log and plot,
+play and the command line. The plumbing block below the imports is neither: skip it.
 """
 
 from __future__ import annotations
@@ -33,8 +34,9 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm  # the notebook widget in Jupyter, a text bar in a shell
 
-# Start-up plumbing, not the algorithm: TensorFlow prints C++ notes to stderr as it loads, whatever
-# TF_CPP_MIN_LOG_LEVEL says (which silences its later ones), so it loads with stderr on /dev/null.
+# ======================================================================================
+# Plumbing, not the algorithm: loading TensorFlow quietly, and compiling. Part 1 uses `compiled`.
+# TensorFlow prints C++ notes to stderr as it loads, whatever TF_CPP_MIN_LOG_LEVEL says: stderr goes to /dev/null.
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 _stderr, _devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
 os.dup2(_devnull, 2)
@@ -46,8 +48,25 @@ finally:
     os.dup2(_stderr, 2)
     for _fd in (_stderr, _devnull):
         os.close(_fd)
-tf.config.threading.set_intra_op_parallelism_threads(1)  # one thread per pool: the network is tiny,
-tf.config.threading.set_inter_op_parallelism_threads(1)  # and a run repeats bit for bit
+with contextlib.suppress(RuntimeError):  # fixed already where TensorFlow ran an op before this import
+    tf.config.threading.set_intra_op_parallelism_threads(1)  # one thread per pool: the network is tiny,
+    tf.config.threading.set_inter_op_parallelism_threads(1)  # and a run repeats bit for bit
+
+CONCRETE_FUNCTIONS = True  # the one speed trick below; tests/benchmark.py prints what it saves
+
+
+def compiled(function, *arguments: tuple[tuple, tf.DType]):
+    """`function` compiled once by XLA for arguments of these (shape, dtype), called with NumPy arrays.
+
+    A call into TensorFlow costs hundreds of microseconds, more than this network's arithmetic: XLA fuses
+    the small layers into a few kernels, and a concrete function skips tf.function's argument matching.
+    """
+    specs = [tf.TensorSpec(shape, dtype) for shape, dtype in arguments]
+    traced = tf.function(function, input_signature=specs, jit_compile=True)
+    if not CONCRETE_FUNCTIONS:
+        return traced
+    concrete = traced.get_concrete_function()
+    return lambda *arrays: concrete(*(tf.constant(a, s.dtype) for a, s in zip(arrays, specs)))
 
 
 # ======================================================================================
@@ -62,13 +81,13 @@ class Config:
     seed: int = 0
     """One seed from which every random stream of the run is derived."""
     episodes: int = 1000
-    """Most training episodes; training also stops at total_steps, or when the bookkeeping stops it."""
+    """At most this many training episodes."""
     total_steps: int = 100_000
-    """Most environment steps, counted over all parallel environments."""
+    """At most this many environment steps, counted over all parallel environments."""
     num_envs: int = 8
     """Environments stepped side by side, so one network call picks every env's action."""
     hidden_units: tuple[int, ...] = (128, 128)
-    """Width of each hidden Dense(relu) layer of the Q-network."""
+    """Width of each hidden Dense(relu) layer of the Q-network; none at all makes Q linear in the state."""
     learning_rate: float = 1e-3
     """Adam's learning rate: the tutorial's alpha."""
     gamma: float = 0.99
@@ -84,9 +103,9 @@ class Config:
     train_every: int = 8
     """Environment steps between two calls of the compiled update."""
     steps_per_execution: int = 4
-    """Gradient steps inside each compiled call (the Keras name): this / train_every per env step."""
+    """Gradient steps in each compiled call (the Keras name): 4 every 8 env steps is one per 2 env steps."""
     target_sync_every: int = 1
-    """Gradient steps between two updates of the target network."""
+    """Gradient steps (not env steps) between two updates of the target network."""
     target_tau: float = 0.02
     """Each target update sets target = tau * online + (1 - tau) * target: 1.0 is a hard copy."""
     loss: str = "huber"
@@ -132,10 +151,10 @@ class Transition(NamedTuple):
     action: int
     next_state: np.ndarray
     reward: float
-    terminated: bool  # the tutorial's `done`: a real end (CartPole: the pole fell), never a time limit
+    terminated: bool  # the tutorial's `done`: a real end (the pole fell or the cart left the track), not a time limit
 
 
-class Batch(NamedTuple):  # transitions stacked field by field: shape (batch_size, ...) or (batches, batch_size, ...)
+class Batch(NamedTuple):  # transitions stacked field by field: each (batch_size, ...) or (num_batches, batch_size, ...)
     states: np.ndarray
     actions: np.ndarray
     next_states: np.ndarray
@@ -157,13 +176,13 @@ class ReplayMemory:
         state, next_state = np.asarray(state, np.float32), np.asarray(next_state, np.float32)
         self.transitions.append(Transition(state, int(action), next_state, float(reward), bool(terminated)))
 
-    def sample(self, batch_size: int, batches: int | None = None) -> Batch:
-        """A mini-batch of distinct transitions (as random.sample draws); `batches` of them stacked."""
+    def sample(self, batch_size: int, num_batches: int | None = None) -> Batch:
+        """A mini-batch of distinct transitions (as random.sample draws); `num_batches` of them stacked."""
         if batch_size > len(self):
             raise ValueError(f"cannot sample {batch_size} transitions from a memory holding {len(self)}.")
-        picks = [self.rng.choice(len(self), batch_size, replace=False) for _ in range(batches or 1)]
+        picks = [self.rng.choice(len(self), batch_size, replace=False) for _ in range(num_batches or 1)]
         states, actions, next_states, rewards, terminated = zip(*(self.transitions[i] for i in np.concatenate(picks)))
-        shape = (batch_size,) if batches is None else (batches, batch_size)
+        shape = (batch_size,) if num_batches is None else (num_batches, batch_size)
         return Batch(  # np.concatenate joins many small arrays far faster than np.array stacks them
             states=np.concatenate(states).reshape(*shape, -1),
             actions=np.array(actions, np.int32).reshape(shape),
@@ -176,7 +195,7 @@ class ReplayMemory:
 # 4. The Q-network (notebook §3): a state in, one Q-value per action out, so a single forward pass scores
 # every action (the architecture of the Atari DQN paper).
 def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128)) -> keras.Model:
-    """An MLP from an observation to a linear Q-value for each action."""
+    """An MLP from an observation to a linear Q-value for each action (no hidden layer: a linear Q)."""
     inputs = keras.Input(shape=(obs_dim,), name="state")
     x = inputs
     for i, units in enumerate(hidden_units):
@@ -184,7 +203,14 @@ def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128)) -> ke
     return keras.Model(inputs, layers.Dense(n_actions, name="q_values")(x), name="q_network")
 
 
-# 5. The TD target: regress Q(s, a) towards r + gamma * Q_target(s', a'), where a' is the best next action. Notebook §6.
+def greedy_policy(q_network: keras.Model):
+    """A function from a batch of states to argmax_a Q(s, a) for each, one compiled call per batch."""
+    state = ((None, q_network.input_shape[-1]), tf.float32)
+    greedy = compiled(lambda states: tf.argmax(q_network(states), axis=-1, output_type=tf.int32), state)
+    return lambda states: greedy(states).numpy()
+
+
+# 5. The TD target: regress Q(s, a) towards r + gamma * Q_target(s', a'), a' the best next action. Notebook §6.
 def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=None):
     """r + gamma * Q_target(s', a'), the bootstrap term dropped only where s' is terminal (a time limit is not).
 
@@ -197,23 +223,7 @@ def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=N
     return rewards + gamma * next_values * (1.0 - terminated)
 
 
-# 6. The update, as one compiled function (notebook §7). A call into TensorFlow costs hundreds of microseconds, more
-# than this network's arithmetic, so each call does several gradient steps, and XLA compiles it once
-# (fusing the small layers into a few kernels). One speed trick goes further, and lives here alone:
-# calling the compiled graph directly (a concrete function) skips tf.function's argument matching on
-# every call; tests/benchmark.py prints what that saves ("without concrete functions").
-CONCRETE_FUNCTIONS = True
-
-
-def compile_xla(function, *specs: tf.TensorSpec):
-    """`function`, compiled once by XLA for arguments of these specs, called with NumPy arrays."""
-    compiled = tf.function(function, input_signature=specs, jit_compile=True)
-    if not CONCRETE_FUNCTIONS:
-        return compiled
-    concrete = compiled.get_concrete_function()
-    return lambda *arrays: concrete(*(tf.constant(a, s.dtype) for a, s in zip(arrays, specs)))
-
-
+# 6. The update (notebook §7): the loss, a gradient step, the target network's update, and K steps per call.
 class DQN:
     """The online Q-network, its target network, the optimiser and the compiled update."""
 
@@ -222,17 +232,15 @@ class DQN:
         self.q_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network.set_weights(self.q_network.get_weights())
-        self.tau = tf.Variable(config.target_tau, trainable=False)  # a variable: RunLog.slow_down lowers it
+        self.tau = tf.Variable(config.target_tau, trainable=False)  # a variable: it can change after compiling
         clip = None if math.isinf(config.max_grad_norm) else config.max_grad_norm
         self.optimizer = keras.optimizers.Adam(config.learning_rate, global_clipnorm=clip)
         self.optimizer.build(self.q_network.trainable_variables)
         self.loss_fn = keras.losses.Huber() if config.loss == "huber" else keras.losses.MeanSquaredError()
-        state, scalar = (None, None, obs_dim), (None, None)  # (steps_per_execution, batch_size, ...)
-        dtypes = dict(zip(Batch._fields, (tf.float32, tf.int32, tf.float32, tf.float32, tf.float32)))
-        specs = [tf.TensorSpec(state if "states" in name else scalar, dtypes[name]) for name in Batch._fields]
-        self._learn = compile_xla(self._gradient_steps, *specs)
-        argmax_q = lambda states: tf.argmax(self.q_network(states), axis=-1, output_type=tf.int32)  # noqa: E731
-        self._greedy = compile_xla(argmax_q, tf.TensorSpec((None, obs_dim), tf.float32))
+        # The update, compiled for K mini-batches stacked: each Batch field shaped (K, batch_size, ...).
+        states, ints, floats = ((None, None, obs_dim), tf.float32), ((None, None), tf.int32), ((None, None), tf.float32)
+        self._learn = compiled(self._gradient_steps, states, ints, states, floats, floats)  # Batch's fields in order
+        self.greedy_actions = greedy_policy(self.q_network)  # argmax_a Q(s, a) for a batch of states
 
     def td_loss(self, batch: Batch):
         """The loss between Q(s, a) of the actions taken and their TD targets."""
@@ -240,6 +248,8 @@ class DQN:
         next_q_online = self.q_network(batch.next_states) if self.config.double_dqn else None
         targets = td_targets(batch.rewards, batch.terminated, next_q, self.config.gamma, next_q_online)
         targets = tf.stop_gradient(targets)  # a fixed label, as in supervised learning: no gradient flows into it
+        # Row i's Q-value of the action it took, q[i, actions[i]]: where the tutorial overwrote one entry
+        # of predict's output with the target and fitted all of them, only the taken action is regressed.
         q_taken = tf.gather(self.q_network(batch.states), batch.actions, batch_dims=1)
         return self.loss_fn(targets, q_taken)
 
@@ -248,31 +258,30 @@ class DQN:
             loss = self.td_loss(batch)
         gradients = tape.gradient(loss, self.q_network.trainable_variables)
         self.optimizer.apply(gradients, self.q_network.trainable_variables)
+        self.update_target()
+        return loss
+
+    def update_target(self):
         # What keeps DQN stable: the target network trails the online one (a hard copy every C
         # steps, or with tau < 1 a small step towards it), so the regression target does not
-        # move with every update. Every target_sync_every steps; in between tau is 0.
+        # move with every update. Every target_sync_every gradient steps; in between tau is 0.
         synced = tf.cast(self.optimizer.iterations % self.config.target_sync_every == 0, tf.float32)
         tau = synced * self.tau
         for target, online in zip(self.target_network.weights, self.q_network.weights):
             target.assign(tau * online + (1.0 - tau) * target)
-        return loss
 
     def _gradient_steps(self, *fields):
-        batches = Batch(*fields)  # each field has a leading axis: one mini-batch per gradient step
-        steps, total_loss = tf.shape(batches.rewards)[0], tf.constant(0.0)
+        stacked = Batch(*fields)  # each field has a leading axis: one mini-batch per gradient step
+        steps, total_loss = tf.shape(stacked.rewards)[0], tf.constant(0.0)
         for k in tf.range(steps):  # AutoGraph makes this a tf.while_loop: compiled once, not unrolled
-            total_loss += self.gradient_step(Batch(*(f[k] for f in batches)))
-        mean_q = tf.reduce_mean(tf.reduce_max(self.q_network(batches.states[-1]), axis=-1))
+            total_loss += self.gradient_step(Batch(*(f[k] for f in stacked)))
+        mean_q = tf.reduce_mean(tf.reduce_max(self.q_network(stacked.states[-1]), axis=-1))
         return total_loss / tf.cast(steps, tf.float32), mean_q
 
-    def learn(self, batches: Batch) -> tuple[float, float]:
+    def learn(self, stacked: Batch) -> tuple[float, float]:
         """One compiled call: a gradient step per mini-batch. Returns the mean TD loss and mean max Q."""
-        loss, mean_q = self._learn(*batches)
+        loss, mean_q = self._learn(*stacked)
         return float(loss), float(mean_q)
-
-    def greedy_actions(self, states: np.ndarray) -> np.ndarray:
-        """argmax_a Q(s, a) for a batch of states, in one compiled call."""
-        return self._greedy(states).numpy()
 
 
 # 7. Exploration: epsilon-greedy, with epsilon falling as training goes on. Notebook §8.
@@ -296,7 +305,7 @@ def select_actions(agent: DQN, states: np.ndarray, epsilon: float, rng: np.rando
 # 8. The training loop. Notebook §9.
 @dataclasses.dataclass
 class Run:
-    """Everything the next training step depends on (what Part 2 saves for an exact resume)."""
+    """Everything the next training step depends on: saving it all is what lets a run resume exactly."""
 
     config: Config
     envs: gym.vector.VectorEnv
@@ -316,13 +325,13 @@ def new_run(config: Config) -> Run:
     keras.utils.set_random_seed(int(network.generate_state(1)[0]))  # the networks' first weights
     envs = make_envs(config.env_id, config.num_envs)
     agent = DQN(envs.single_observation_space.shape[0], int(envs.single_action_space.n), config)
-    states, _ = envs.reset(seed=env_starts.generate_state(config.num_envs).tolist())  # seeds < 2**32
+    states, _ = envs.reset(seed=env_starts.generate_state(config.num_envs).tolist())  # one seed per env
     memory = ReplayMemory(config.memory_size, seed=replay)
     return Run(config, envs, agent, memory, np.random.default_rng(exploration), states)
 
 
 class Bookkeeping:
-    """Where the loop hands finished episodes. This one keeps their returns; Part 2's RunLog does more."""
+    """Where the loop hands finished episodes. This one keeps their returns; a subclass may evaluate, save, stop."""
 
     stop = False  # set to end training after the current step
 
@@ -345,7 +354,8 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
             run.memory.store(*transition)
         run.states = next_states  # where an episode ended, already the next episode's first observation
         run.env_steps += config.num_envs
-        # Learn once per train_every env steps: when this step crossed a multiple of it (train_every >= num_envs).
+        # Learn once per train_every env steps: whenever this step crossed a multiple of it. With 8 envs and
+        # train_every 12, env_steps runs 8, 16, 24, 32, 40, 48 and learns at 16, 24, 40 and 48: 4 calls in 48.
         if len(run.memory) >= config.learning_starts and run.env_steps % config.train_every < config.num_envs:
             run.loss, run.mean_q = run.agent.learn(run.memory.sample(config.batch_size, config.steps_per_execution))
         finished = terminated | truncated  # either way the episode is over
@@ -408,8 +418,8 @@ def check_settings(config: Settings) -> None:
     for name in positive.split():
         if getattr(config, name) <= 0:
             raise ValueError(f"{name} must be a positive whole number, got {getattr(config, name)}.")
-    if not config.hidden_units or min(config.hidden_units) <= 0:
-        raise ValueError(f"hidden_units must be one or more positive widths, got {config.hidden_units}.")
+    if any(units <= 0 for units in config.hidden_units):
+        raise ValueError(f"hidden_units must be positive widths (or none, for a linear Q), got {config.hidden_units}.")
     for name in ("epsilon_start", "epsilon_end", "epsilon_decay"):
         if not 0.0 <= getattr(config, name) <= 1.0:
             raise ValueError(f"{name} must lie in [0, 1], got {getattr(config, name)}.")
@@ -422,13 +432,14 @@ def check_settings(config: Settings) -> None:
         if not getattr(config, name) > 0:
             raise ValueError(f"{name} must be positive, got {getattr(config, name)}.")
     if config.batch_size > min(config.memory_size, config.learning_starts):
-        raise ValueError(f"batch_size ({config.batch_size}) cannot exceed memory_size or learning_starts.")
+        raise ValueError(f"batch_size ({config.batch_size}) cannot exceed memory_size or learning_starts: "
+                         "lower --batch-size or raise --learning-starts.")  # fmt: skip
     if config.learning_starts > config.memory_size:
-        raise ValueError(
-            f"learning_starts ({config.learning_starts}) cannot exceed memory_size ({config.memory_size})."
-        )
+        raise ValueError(f"learning_starts ({config.learning_starts}) cannot exceed memory_size "
+                         f"({config.memory_size}): raise --memory-size or lower --learning-starts.")  # fmt: skip
     if config.train_every < config.num_envs:
-        raise ValueError(f"train_every ({config.train_every}) must be at least num_envs ({config.num_envs}).")
+        raise ValueError(f"train_every ({config.train_every}) must be at least num_envs ({config.num_envs}): "
+                         f"raise --train-every to {config.num_envs} or more too.")  # fmt: skip
     if config.loss not in ("huber", "mse"):
         raise ValueError(f"loss must be 'huber' or 'mse', got {config.loss!r}.")
     if config.epsilon_schedule not in ("linear", "episode"):
@@ -440,6 +451,8 @@ def make_env(env_id: str, render_mode: str | None = None, max_steps: int | None 
     """One Gymnasium env for evaluation and play, refusing any that this DQN cannot drive."""
     if render_mode == "rgb_array":
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # draw off-screen: no display needed
+    if render_mode == "human":  # a window without OpenGL: Mesa's OpenGL brings an LLVM that crashes into TensorFlow's
+        os.environ.setdefault("SDL_FRAMEBUFFER_ACCELERATION", "0")
     try:
         env = gym.make(env_id, render_mode=render_mode, max_episode_steps=max_steps)
     except gym.error.Error as error:
@@ -606,8 +619,9 @@ class RunLog(Bookkeeping):
             self.to_tensorboard(run, self.rows[-1])
         self.bar.update(len(returns))
         recent = [row["return"] for row in self.rows[-20:]]
-        self.bar.set_postfix(return_=f"{returns[-1]:.0f}", mean20=f"{np.mean(recent):.0f}", eps=f"{epsilon:.2f}",
-                             steps_s=f"{run.env_steps / self.seconds():.0f}", refresh=False)  # fmt: skip
+        postfix = {"return": f"{returns[-1]:.0f}", "mean20": f"{np.mean(recent):.0f}", "eps": f"{epsilon:.2f}",
+                   "steps/s": f"{run.env_steps / self.seconds():.0f}"}  # fmt: skip
+        self.bar.set_postfix(postfix, refresh=False)
         if run.env_steps >= self.next_eval:
             self.next_eval = (run.env_steps // self.config.eval_every + 1) * self.config.eval_every
             self.evaluate(run)
@@ -654,6 +668,8 @@ class RunLog(Bookkeeping):
                  f"{self.seconds():.1f} s of training")  # fmt: skip
         if self.config.early_stop:
             self.stop = True
+            self.bar.total = self.bar.n  # the bar ends full: an early stop is the goal reached, not a crash
+            self.bar.set_postfix_str(f"solved at episode {run.episodes}")
             return self.say("stopping")
         self.slow_down(run)
         self.say(f"training on with learning rate {self.config.solved_learning_rate:g}, "
@@ -958,9 +974,23 @@ def save_gif(frames: list, path: Path, fps: float, every: int = 2, scale: float 
     atomic_write(path, write)
 
 
+def has_display() -> bool:
+    """Whether a window can open: always on macOS and Windows, with an X or Wayland display on Linux."""
+    return not sys.platform.startswith("linux") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
 def play(checkpoint: str | None, env_id: str = "CartPole-v1", episodes: int = 10, seed: int = PLAY_SEED,
-         max_steps: int | None = None, gif: str | None = None, echo=print) -> list[float]:  # fmt: skip
-    """Replay a checkpoint (or the random agent with checkpoint=None) with its greedy policy."""
+         max_steps: int | None = None, gif: str | None = None, human: bool = False,
+         echo=print) -> list[float]:  # fmt: skip
+    """Replay a checkpoint (or the random agent with checkpoint=None) with its greedy policy.
+
+    Headless by default; `human` shows the episodes one after another in a window, in real time.
+    """
+    if human and gif:
+        raise ValueError("give --human or --gif, not both.")
+    if human and not has_display():
+        raise ValueError("--human needs a display and none was found (DISPLAY is not set): play headless, "
+                         "or write an animation with --gif PATH.")  # fmt: skip
     if episodes <= 0:
         raise ValueError(f"episodes must be a positive whole number, got {episodes}.")
     if max_steps is not None and max_steps <= 0:
@@ -968,15 +998,20 @@ def play(checkpoint: str | None, env_id: str = "CartPole-v1", episodes: int = 10
     if gif is not None and not Path(gif).resolve().parent.is_dir():
         raise ValueError(f"the folder of --gif {gif} does not exist.")
     seeds = list(range(seed, seed + episodes))
-    envs = [make_env(env_id, "rgb_array" if gif and i == 0 else None, max_steps) for i in range(episodes)]
+    if human:  # one window, one episode after another
+        envs = [make_env(env_id, "human", max_steps)]
+    else:  # every episode side by side, headless
+        envs = [make_env(env_id, "rgb_array" if gif and i == 0 else None, max_steps) for i in range(episodes)]
     if checkpoint is None:
         policy = random_policy(int(envs[0].action_space.n), seed)
     else:
         model = load_q_network(checkpoint, envs[0])
-        greedy = compile_xla(lambda s: tf.argmax(model(s), axis=-1), tf.TensorSpec(model.input_shape, tf.float32))
-        policy = lambda states: greedy(states).numpy()  # noqa: E731
+        policy = greedy_policy(model)
     frames = [] if gif else None
-    returns = run_episodes(policy, envs, seeds, frames)
+    if human:
+        returns = [run_episodes(policy, envs, [s])[0] for s in seeds]
+    else:
+        returns = run_episodes(policy, envs, seeds, frames)
     fps = envs[0].metadata.get("render_fps", 50)
     for e in envs:
         e.close()
@@ -1015,15 +1050,22 @@ def add_config_flags(parser: argparse.ArgumentParser) -> None:
         help_text = f"{docs.get(f.name, '').rstrip('.')} (default: {getattr(defaults, f.name)})".replace("%", "%%")
         if f.type == "bool":
             parser.add_argument(*flags, action=argparse.BooleanOptionalAction, default=None, help=help_text)
-        elif f.name == "hidden_units":
-            parser.add_argument(*flags, type=int, nargs="+", default=None, metavar="N", help=help_text)
+        elif f.name == "hidden_units":  # the flag alone, with no width, gives a linear Q-function
+            parser.add_argument(*flags, type=int, nargs="*", default=None, metavar="N", help=help_text)
         else:
             kind = {"int": int, "float": float, "str": str}[f.type]
             parser.add_argument(*flags, type=kind, default=None, help=help_text, dest=f.name)
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse, telling a mistake in two lines (what is wrong, then where help is) instead of the usage."""
+
+    def error(self, message: str):
+        self.exit(2, f"error: {message}\nsee: python {self.prog} --help\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description="Deep Q-learning on CartPole-v1 with TensorFlow/Keras.")
+    parser = Parser(description="Deep Q-learning on CartPole-v1 with TensorFlow/Keras.")
     commands = parser.add_subparsers(dest="command", required=True)
     t = commands.add_parser(
         "train",
@@ -1047,7 +1089,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     add_config_flags(t)
 
-    p = commands.add_parser("play", help="replay a checkpoint headless with its greedy policy")
+    p = commands.add_parser("play", help="replay a checkpoint with its greedy policy (headless, or --human)")
     p.add_argument("checkpoint", nargs="?", help="a .keras file, e.g. models/cartpole_dqn.keras")
     p.add_argument("--random", action="store_true", help="play the random agent instead")
     p.add_argument("--env", default="CartPole-v1", help="environment id (default: CartPole-v1)")
@@ -1056,6 +1098,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seed of the first episode (default: the start of a block no training run uses)")  # fmt: skip
     p.add_argument("--max-steps", type=int, help="episode step limit, e.g. 5000 to lift CartPole's 500")
     p.add_argument("--gif", metavar="PATH", help="write an animation of the first episode")
+    p.add_argument("--human", action="store_true", help="watch the episodes in a window (needs a display)")
     return parser
 
 
@@ -1074,7 +1117,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "play":
             if args.random == (args.checkpoint is not None):
                 raise ValueError("give either a CHECKPOINT to play or --random, not both or neither.")
-            play(args.checkpoint, args.env, args.episodes, args.seed, args.max_steps, args.gif)
+            play(args.checkpoint, args.env, args.episodes, args.seed, args.max_steps, args.gif, human=args.human)
             return 0
         config = config_from_args(args)
         models_dir = args.models_dir or (Path(args.resume).parent if args.resume else "models")

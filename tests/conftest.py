@@ -18,8 +18,8 @@ TINY = [
 
 
 def run_cli(*args: str, timeout: float = 300, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    """Run `python dqn_cartpole.py ARGS` headless (no DISPLAY), capturing its output."""
-    env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
+    """Run `python dqn_cartpole.py ARGS` headless (no display at all), capturing its output."""
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     return subprocess.run(
         [sys.executable, str(SCRIPT), *args],
         capture_output=True,

@@ -2,7 +2,9 @@
 
 import csv
 import json
+import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -90,6 +92,39 @@ def test_the_random_agent_fails_quickly_and_lifting_the_limit_lets_the_trained_o
     long = run_cli("play", str(SHIPPED), "--episodes", "3", "--max-steps", "2000")
     assert long.returncode == 0, long.stderr
     assert mean_return(long.stdout) > 500
+
+
+@pytest.fixture
+def virtual_display():
+    """A real X server with no screen (Xvfb), as a desktop would give play --human."""
+    if shutil.which("Xvfb") is None or shutil.which("xwininfo") is None:
+        pytest.skip("needs Xvfb and xwininfo (Debian's xvfb and x11-utils; .ci/run installs them)")
+    display = f":{100 + os.getpid() % 400}"
+    server = subprocess.Popen(["Xvfb", display, "-screen", "0", "800x600x24", "-nolisten", "tcp"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.time() + 20
+    while subprocess.run(["xwininfo", "-root", "-display", display], capture_output=True).returncode != 0:
+        assert server.poll() is None and time.time() < deadline, "Xvfb did not start"
+        time.sleep(0.1)
+    yield display
+    server.terminate()
+    server.wait(timeout=10)
+
+
+def test_play_human_opens_a_window_where_there_is_a_display(virtual_display):
+    env = {k: v for k, v in os.environ.items() if k != "WAYLAND_DISPLAY"} | {"DISPLAY": virtual_display}
+    command = [sys.executable, str(SCRIPT), "play", str(SHIPPED), "--human", "--episodes", "1", "--max-steps", "150"]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    windows = set()
+    while process.poll() is None:  # CartPole draws on a 600x400 window: look for it while the episode runs
+        tree = subprocess.run(["xwininfo", "-root", "-tree", "-display", virtual_display], capture_output=True,
+                              text=True).stdout  # fmt: skip
+        windows |= set(re.findall(r"\b(\d+x\d+)\+", tree))
+        time.sleep(0.05)
+    stdout, stderr = process.communicate()
+    assert process.returncode == 0, stderr
+    assert "600x400" in windows, windows
+    assert mean_return(stdout) == 150  # it played the episode, to the lifted limit, in that window
 
 
 def start_training(tmp_path, *extra):

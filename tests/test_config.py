@@ -1,8 +1,11 @@
 import dataclasses
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
+from conftest import ROOT
 
 import dqn_cartpole as dqn
 
@@ -125,3 +128,21 @@ def test_a_run_that_ends_on_its_budget_ends_with_an_evaluation_and_a_best_model(
     config = dqn.Settings(total_steps=1200, learning_starts=256, eval_every=10**6, eval_episodes=2)
     log = dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False)
     assert log.rows[-1]["eval_return"] != "" and (tmp_path / "m" / "best.keras").is_file()
+
+
+def test_no_hidden_units_gives_the_articles_linear_q_function(tmp_path):
+    config = dqn.config_from_args(dqn.build_parser().parse_args(["train", "--hidden-units"]))
+    assert config.hidden_units == ()
+    dqn.check_settings(config)  # allowed: Q(s, .) = W s + b
+    run = dqn.new_run(dataclasses.replace(config, total_steps=1600, learning_starts=256))
+    assert [layer.name for layer in run.agent.q_network.layers] == ["state", "q_values"]
+    assert run.agent.q_network.count_params() == 4 * 2 + 2
+    dqn.train(run)
+    assert not math.isnan(run.loss)  # and it trains
+
+
+def test_the_module_imports_after_tensorflow_has_already_run_an_op():
+    """A notebook may import TensorFlow and use it first; the thread settings then cannot change."""
+    code = "import tensorflow as tf; tf.constant(1.0) + 1; import dqn_cartpole; print('imported')"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert result.returncode == 0 and result.stdout.strip() == "imported", result.stderr[-500:]

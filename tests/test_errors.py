@@ -99,3 +99,25 @@ def test_an_interrupted_save_leaves_the_old_file_whole(tmp_path):
         dqn_cartpole.atomic_write(target, crash_halfway)
     assert target.read_bytes() == b"the good model"
     assert list(tmp_path.iterdir()) == [target]
+
+
+def test_a_mistyped_flag_value_gets_the_error_and_one_hint_not_the_usage():
+    result = run_cli("train", "--preset", "articel")
+    assert result.returncode == 2 and result.stdout == ""
+    error, hint = result.stderr.strip().splitlines()  # exactly two lines
+    assert error.startswith("error: argument --preset: invalid choice: 'articel'") and "article" in error
+    assert hint == "see: python dqn_cartpole.py train --help"
+
+
+def test_a_refusal_that_another_flag_would_fix_names_that_flag(capsys):
+    err = one_line_error(["train", "--num-envs", "16"], capsys)
+    assert "train_every (8) must be at least num_envs (16)" in err and "--train-every" in err
+
+
+def test_play_human_without_a_display_is_refused_in_one_line():
+    result = run_cli("play", str(SHIPPED), "--human")  # run_cli removes DISPLAY
+    assert result.returncode == 2 and result.stdout == ""
+    assert result.stderr.strip().splitlines() == [
+        "error: --human needs a display and none was found (DISPLAY is not set): play headless, "
+        "or write an animation with --gif PATH."
+    ]

@@ -34,7 +34,7 @@ def test_a_full_memory_evicts_the_oldest_transition_first():
     assert len(memory) == 3
     assert [t.reward for t in memory.transitions] == [1.0, 2.0, 3.0]
     memory.store(*transition(4))
-    assert set(memory.sample(3, batches=20).rewards.ravel()) == {2.0, 3.0, 4.0}
+    assert set(memory.sample(3, num_batches=20).rewards.ravel()) == {2.0, 3.0, 4.0}
 
 
 def test_a_batch_has_one_stacked_array_per_field_with_fixed_dtypes():
@@ -56,13 +56,13 @@ def test_each_sampled_row_keeps_the_fields_of_one_transition_together():
 
 
 def test_a_mini_batch_never_repeats_a_transition_as_random_sample_does():
-    batch = filled(40, 40).sample(40, batches=5)
+    batch = filled(40, 40).sample(40, num_batches=5)
     for rewards in batch.rewards:
         assert sorted(rewards.tolist()) == [float(i) for i in range(40)]
 
 
 def test_many_batches_come_back_with_a_leading_axis():
-    batch = filled(100, 50).sample(8, batches=5)
+    batch = filled(100, 50).sample(8, num_batches=5)
     assert batch.states.shape == (5, 8, 4)
     assert batch.actions.shape == (5, 8)
 
