@@ -368,7 +368,7 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
 
 # ======================================================================================
 # Part 2: around the algorithm, in this order:
-#   settings and presets (Settings, ARTICLE, check_settings); evaluation (make_env, env_seeds,
+#   settings and presets (Settings, ARTICLE, check_settings); evaluation (make_single_env, env_seeds,
 #   run_episodes); the bookkeeping (RunLog: CSV rows, screen and check, best.keras, checkpoints,
 #   tqdm, TensorBoard, Ctrl-C) and train_and_save; saving and exact resume (save_checkpoint,
 #   restore); the log and plot; play and GIF; the command line (main).
@@ -444,10 +444,10 @@ def check_settings(config: Settings) -> None:
         raise ValueError(f"loss must be 'huber' or 'mse', got {config.loss!r}.")
     if config.epsilon_schedule not in ("linear", "episode"):
         raise ValueError(f"epsilon_schedule must be 'linear' or 'episode', got {config.epsilon_schedule!r}.")
-    make_env(config.env_id).close()  # an env this DQN cannot drive is refused here
+    make_single_env(config.env_id).close()  # an env this DQN cannot drive is refused here
 
 
-def make_env(env_id: str, render_mode: str | None = None, max_steps: int | None = None) -> gym.Env:
+def make_single_env(env_id: str, render_mode: str | None = None, max_steps: int | None = None) -> gym.Env:
     """One Gymnasium env for evaluation and play, refusing any that this DQN cannot drive."""
     if render_mode == "rgb_array":
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # draw off-screen: no display needed
@@ -633,7 +633,7 @@ class RunLog(Bookkeeping):
     def greedy_mean(self, run: Run, seeds_and_envs: tuple[list[int], list[gym.Env]]) -> float:
         seeds, envs = seeds_and_envs
         if not envs:  # made on first use
-            envs.extend(make_env(self.config.env_id) for _ in seeds)
+            envs.extend(make_single_env(self.config.env_id) for _ in seeds)
         return float(np.mean(run_episodes(run.agent.greedy_actions, envs, seeds)))
 
     def evaluate(self, run: Run) -> None:
@@ -867,7 +867,7 @@ def restore(run: Run, log: RunLog, checkpoint: Path) -> str | None:
     """Load a checkpoint into a fresh run and its log; returns a note if the episodes restart."""
     arrays, record = load_state(checkpoint)
     agent = run.agent
-    with contextlib.closing(make_env(run.config.env_id)) as env:
+    with contextlib.closing(make_single_env(run.config.env_id)) as env:
         saved_network = load_q_network(checkpoint, env)  # refuses a network made for another env
     try:
         agent.q_network.set_weights(saved_network.get_weights())
@@ -999,9 +999,9 @@ def play(checkpoint: str | None, env_id: str = "CartPole-v1", episodes: int = 10
         raise ValueError(f"the folder of --gif {gif} does not exist.")
     seeds = list(range(seed, seed + episodes))
     if human:  # one window, one episode after another
-        envs = [make_env(env_id, "human", max_steps)]
+        envs = [make_single_env(env_id, "human", max_steps)]
     else:  # every episode side by side, headless
-        envs = [make_env(env_id, "rgb_array" if gif and i == 0 else None, max_steps) for i in range(episodes)]
+        envs = [make_single_env(env_id, "rgb_array" if gif and i == 0 else None, max_steps) for i in range(episodes)]
     if checkpoint is None:
         policy = random_policy(int(envs[0].action_space.n), seed)
     else:

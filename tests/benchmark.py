@@ -54,7 +54,7 @@ SOLVED = re.compile(r"solved: .* at episode (\d+), env step (\d+), ([\d.]+) s of
 def tutorial_loop(steps: int) -> float:
     """The tutorial's way, for comparison: model.predict for every action and twice per
     update, then model.fit on one mini-batch, after every env step. Returns env steps/s."""
-    env = dqn.make_env("CartPole-v1")
+    env = dqn.make_single_env("CartPole-v1")
     model = keras.Sequential(
         [keras.Input((4,))] + [layers.Dense(16, activation="relu") for _ in range(4)] + [layers.Dense(2)]
     )
