@@ -51,14 +51,30 @@ def test_the_notebook_runs_top_to_bottom(monkeypatch):
     assert not [o for o in outputs if o.output_type == "error"]
     assert not ["".join(o.text) for o in outputs if o.output_type == "stream" and o.name == "stderr"]
     images = [o for o in outputs if "image/png" in o.get("data", {}) or "image/gif" in o.get("data", {})]
-    # epsilon schedules, experiments 1-4 (experiment 3 is plot_rewards' figure), two animations
+    # epsilon schedules, experiments 1-4 (3 is plot_rewards' figure, 4 has Double DQN beside plain), two animations
     assert len(images) == 7
     assert os.path.isfile(ROOT / "plots" / "notebook" / "default" / "rewards.png")
     # the loop is shown in pieces: every piece of source on screen is short, and there are many
     sources = displayed_sources(outputs)
     assert len(sources) >= 10
     assert "def train(" in "".join(sources) and "class ReplayMemory" in "".join(sources)
+    # the update in the order it is explained: loss, gradient step, target update, K steps per call, then __init__
+    pieces = ("def td_loss(", "def gradient_step(", "def update_target(", "def _gradient_steps(", "self.tau =")
+    order = [next(i for i, source in enumerate(sources) if piece in source) for piece in pieces]
+    assert order == sorted(order)
     assert max(len(source.splitlines()) for source in sources) <= MAX_SOURCE_LINES
+
+
+def test_the_notebook_maps_the_article_and_offers_exercises():
+    """The article's loop beside ours, and "try it" exercises (one the linear Q-function), not run by default."""
+    notebook = nbformat.read(NOTEBOOK, as_version=4)
+    prose = "\n".join(cell.source for cell in notebook.cells if cell.cell_type == "markdown")
+    for article_line in ("model.predict", "targets[range(batch), action]", "model.fit", "done"):
+        assert article_line in prose
+    assert "batch_dims=1" in prose and "double_dqn=True" in prose and "--human" in prose
+    exercises = [line for line in prose.splitlines() if line[:1].isdigit() and "`try_it(" in line]
+    assert 3 <= len(exercises) <= 5 and any("hidden_units=()" in line for line in exercises)
+    assert not any("try_it(hidden_units=())" in source for source in code_cells(notebook))
 
 
 def test_the_committed_outputs_show_the_script_as_it_is_now():
