@@ -70,7 +70,7 @@ def compiled(function, *arguments: tuple[tuple, tf.DType]):
 
 
 # ======================================================================================
-# Part 1: the algorithm, in the tutorial's order.
+# Part 1: the algorithm, piece by piece; each heading names the notebook section that explains it.
 
 
 # 1. Configuration: every hyperparameter, each also a flag (--target-tau for target_tau). Notebook §10.
@@ -181,9 +181,11 @@ class ReplayMemory:
         if batch_size > len(self):
             raise ValueError(f"cannot sample {batch_size} transitions from a memory holding {len(self)}.")
         picks = [self.rng.choice(len(self), batch_size, replace=False) for _ in range(num_batches or 1)]
-        states, actions, next_states, rewards, terminated = zip(*(self.transitions[i] for i in np.concatenate(picks)))
+        picked = (self.transitions[i] for i in np.concatenate(picks))
+        states, actions, next_states, rewards, terminated = zip(*picked)  # one tuple per field
         shape = (batch_size,) if num_batches is None else (num_batches, batch_size)
-        return Batch(  # np.concatenate joins many small arrays far faster than np.array stacks them
+        # Each field as one array of that shape (states: with a last axis of the 4 numbers). np.concatenate
+        return Batch(  # joins the many small state arrays far faster than np.array stacks them
             states=np.concatenate(states).reshape(*shape, -1),
             actions=np.array(actions, np.int32).reshape(shape),
             next_states=np.concatenate(next_states).reshape(*shape, -1),
@@ -205,7 +207,7 @@ def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128)) -> ke
 
 def greedy_policy(q_network: keras.Model):
     """A function from a batch of states to argmax_a Q(s, a) for each, one compiled call per batch."""
-    state = ((None, q_network.input_shape[-1]), tf.float32)
+    state = ((None, q_network.input_shape[-1]), tf.float32)  # (shape, dtype) of the argument; None: any size
     greedy = compiled(lambda states: tf.argmax(q_network(states), axis=-1, output_type=tf.int32), state)
     return lambda states: greedy(states).numpy()
 
