@@ -58,7 +58,7 @@ CONCRETE_FUNCTIONS = True  # the one speed trick below; tests/benchmark.py print
 def compiled(function, *arguments: tuple[tuple, tf.DType]):
     """`function` compiled once by XLA for arguments of these (shape, dtype), called with NumPy arrays.
 
-    A call into TensorFlow costs hundreds of microseconds, more than this network's arithmetic: XLA fuses
+    A call into TensorFlow costs about a millisecond, more than a gradient step of this network: XLA fuses
     the small layers into a few kernels, and a concrete function skips tf.function's argument matching.
     """
     specs = [tf.TensorSpec(shape, dtype) for shape, dtype in arguments]
@@ -92,7 +92,7 @@ class Config:
     """Adam's learning rate: the tutorial's alpha."""
     gamma: float = 0.99
     """Discount factor of future rewards."""
-    double_dqn: bool = False
+    double_dqn: bool = True
     """Double DQN: the online network picks the next action, the target network scores it."""
     memory_size: int = 10_000
     """Replay memory capacity; once full, each new transition evicts the oldest."""
@@ -100,10 +100,10 @@ class Config:
     """Transitions per gradient step."""
     learning_starts: int = 1000
     """Transitions to collect before the first gradient step (the tutorial's memory length before training)."""
-    train_every: int = 8
+    train_every: int = 16
     """Environment steps between two calls of the compiled update."""
-    steps_per_execution: int = 4
-    """Gradient steps in each compiled call (the Keras name): 4 every 8 env steps is one per 2 env steps."""
+    steps_per_execution: int = 8
+    """Gradient steps in each compiled call (the Keras name): 8 every 16 env steps is one per 2 env steps."""
     target_sync_every: int = 1
     """Gradient steps (not env steps) between two updates of the target network."""
     target_tau: float = 0.02
@@ -389,9 +389,9 @@ class Settings(Config):
     """Greedy episodes of the check that follows a screen at the reward threshold, on other seeds."""
     early_stop: bool = True
     """Stop once a check passes; with --no-early-stop, train on with the solved_* step sizes."""
-    solved_learning_rate: float = 1e-4
+    solved_learning_rate: float = 3e-4
     """With --no-early-stop: the learning rate from the first passed check on."""
-    solved_target_tau: float = 0.002
+    solved_target_tau: float = 0.005
     """With --no-early-stop: target_tau from the first passed check on."""
     checkpoint_every: int = 25
     """Save models/episode_NNNN.keras each time the episode count passes a multiple of this."""

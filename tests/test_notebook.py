@@ -86,3 +86,10 @@ def test_the_committed_outputs_show_the_script_as_it_is_now():
     assert len(sources) >= 10
     stale = [line for source in sources for line in source.splitlines() if line.strip() not in script_lines]
     assert not stale, f"re-execute the notebook: these lines changed since its outputs were saved: {stale[:3]}"
+
+
+def test_settings_appear_only_after_section_10_introduces_them():
+    """Sections 1-9 teach the algorithm with Config; Settings (evaluation, stopping, presets) comes in section 10."""
+    cells = nbformat.read(NOTEBOOK, as_version=4).cells
+    section_10 = next(i for i, cell in enumerate(cells) if cell.cell_type == "markdown" and "## 10." in cell.source)
+    assert not [i for i, cell in enumerate(cells[:section_10]) if "Settings" in cell.source or "preset" in cell.source]
