@@ -9,8 +9,10 @@ not collect it, and it takes about 15 minutes. What it runs, in order:
 1. the replay memory's sampling and one compiled update, in isolation;
 2. `train --preset article` as a user runs it (one env, a gradient step per env step,
    evaluations included) against the tutorial's own loop, and a profile of what dominates;
-3. the default `train`, whole command, side by side with the script of commit bb9b2db and
-   with this script without its one speed trick (CONCRETE_FUNCTIONS), alternately, seeds 0-4;
+3. the default `train`, whole command, side by side with the script of commit bb9b2db (the last
+   before Double DQN and these defaults), with this script given bb9b2db's defaults as flags (the
+   same runs as bb9b2db's, step for step: what the code alone changed) and with this script
+   without its one speed trick (CONCRETE_FUNCTIONS), alternately, seeds 0-9;
 4. for seeds 0-9: env steps and seconds to the passed 100-episode check, best.keras over
    100 unseen episodes, then the same seed trained on with --no-early-stop for 30,000 env
    steps after its solve: the share of later evaluations >= 475, the deepest fall from the
@@ -174,14 +176,21 @@ def profile_article_run(steps: int) -> tuple[float, float, list[tuple[str, float
     return total, steps / total, [(label, seconds(function) / total) for label, function in parts]
 
 
+# bb9b2db's defaults, as flags of this script: with them it makes bb9b2db's runs, step for step.
+OLD_DEFAULTS = ["--no-double-dqn", "--train-every", "8", "--steps-per-execution", "4", "--solved-learning-rate", "1e-4",
+                "--solved-target-tau", "0.002"]  # fmt: skip
+KINDS = ("new", "old", "old_defaults", "plain")
+
+
 def side_by_side(seeds: list[int], tmp: Path, old_script: Path) -> dict:
-    """The default train, whole command: this script, the old one, this one without the trick."""
-    times = {"new": {}, "old": {}, "plain": {}}
+    """The default train, whole command: this script, the old one, this one with the old defaults, without the trick."""
+    times = {kind: {} for kind in KINDS}
     for seed in seeds:
-        for kind in ("new", "old", "plain"):  # alternately, so drift on the machine hits all three alike
+        for kind in KINDS:  # alternately, so drift on the machine hits all of them alike
             out = tmp / f"{kind}{seed}"
             out.mkdir()
             args = ["--seed", str(seed), "--models-dir", "m", "--plots-dir", "p"]
+            args += OLD_DEFAULTS if kind == "old_defaults" else []
             result = run_command(args, out, old_script if kind == "old" else None, plain_calls=kind == "plain")
             times[kind][seed] = result | {"dir": out}
     return times
@@ -223,7 +232,7 @@ def plot_seeds(default_rows: dict, article_rows: dict, path: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
-    parser.add_argument("--side-by-side-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--side-by-side-seeds", type=int, nargs="+", default=list(range(10)))
     parser.add_argument("--stay-steps", type=int, default=30_000)
     parser.add_argument("--article-steps", type=int, default=20_000, help="budget of the article preset's runs")
     parser.add_argument("--tutorial-steps", type=int, default=60)
@@ -268,14 +277,16 @@ def main() -> None:
                                              capture_output=True, text=True, check=True).stdout)  # fmt: skip
         times = side_by_side(args.side_by_side_seeds, tmp, old_script)
         print(f"\ndefault `train`, whole command (s), seeds {args.side_by_side_seeds}, run alternately:")
-        print("| seed | this script | script of " + OLD_COMMIT + " | without concrete functions |")
-        print("| ---: | ---: | ---: | ---: |")
+        print(f"| seed | this script | script of {OLD_COMMIT} | this script, {OLD_COMMIT}'s defaults | without "
+              "concrete functions |")  # fmt: skip
+        print("| ---: | ---: | ---: | ---: | ---: |")
         for seed in args.side_by_side_seeds:
-            cells = " | ".join(f"{times[kind][seed]['seconds']:.1f}" for kind in ("new", "old", "plain"))
+            cells = " | ".join(f"{times[kind][seed]['seconds']:.1f}" for kind in KINDS)
             print(f"| {seed} | {cells} |")
         med = {k: median(v["seconds"] for v in times[k].values()) for k in times}
-        print(f"| median | {med['new']:.1f} | {med['old']:.1f} | {med['plain']:.1f} |")
-        print(f"this script / {OLD_COMMIT}: {med['new'] / med['old']:.2f}x (target <= 1.25x)")
+        print(f"| median | {' | '.join(f'{med[kind]:.1f}' for kind in KINDS)} |")
+        print(f"this script / {OLD_COMMIT}: {med['new'] / med['old']:.2f}x (target <= 1.25x); with {OLD_COMMIT}'s "
+              f"defaults, the same runs: {med['old_defaults'] / med['old']:.2f}x (target <= 1.10x)")  # fmt: skip
         print(f"without concrete functions: {med['plain']:.1f} s, {med['plain'] / med['new']:.2f}x this script's "
               "median: the trick saves that")  # fmt: skip
 
@@ -324,7 +335,10 @@ def main() -> None:
             print(f"| median (range) | {spread('step', ',.0f')} | {spread('whole', '.1f')} | "
                   f"{spread('training', '.1f')} | {spread('held', '.1f')} | {spread('share', '.0%')} | "
                   f"{spread('fall', '.0f')} | {spread('longest', '.0f')} |")  # fmt: skip
-        print(f"solved {len(solved)} of {len(results)} seeds; the defaults were chosen on seeds 0-4")
+        staying = sum(r["share"] >= 0.9 for r in solved)
+        print(f"solved {len(solved)} of {len(results)} seeds; staying solved (>= 90% of later evaluations) on "
+              f"{staying}; the defaults were chosen on seeds 0-9 (tests/sweep.py prints the frontier of the settings "
+              "tried; tests/README.md shows it)")  # fmt: skip
 
         # 5. The picture: every seed's evaluations, the default beside the article preset.
         article_rows = {}
