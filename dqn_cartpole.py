@@ -62,9 +62,9 @@ class Config:
     seed: int = 0
     """One seed from which every random stream of the run is derived."""
     episodes: int = 1000
-    """Most training episodes; training also stops at total_steps, or when the bookkeeping stops it."""
+    """Training episodes, exactly; training also stops at total_steps, or when the bookkeeping stops it."""
     total_steps: int = 100_000
-    """Most environment steps, counted over all parallel environments."""
+    """Most environment steps, counted over all parallel environments (rounded up to a multiple of num_envs)."""
     num_envs: int = 8
     """Environments stepped side by side, so one network call picks every env's action."""
     hidden_units: tuple[int, ...] = (128, 128)
@@ -86,7 +86,7 @@ class Config:
     steps_per_execution: int = 4
     """Gradient steps inside each compiled call (the Keras name): this / train_every per env step."""
     target_sync_every: int = 1
-    """Gradient steps between two updates of the target network."""
+    """Gradient steps (not env steps) between two updates of the target network."""
     target_tau: float = 0.02
     """Each target update sets target = tau * online + (1 - tau) * target: 1.0 is a hard copy."""
     loss: str = "huber"
@@ -349,6 +349,8 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
         if len(run.memory) >= config.learning_starts and run.env_steps % config.train_every < config.num_envs:
             run.loss, run.mean_q = run.agent.learn(run.memory.sample(config.batch_size, config.steps_per_execution))
         finished = terminated | truncated  # either way the episode is over
+        # --episodes is exact: episodes that finish past it in this last step are neither counted nor logged.
+        finished &= np.cumsum(finished) <= config.episodes - run.episodes
         if finished.any():
             run.episodes += int(finished.sum())
             stats = info["episode"]  # from RecordEpisodeStatistics: each episode's return "r" and length "l"
