@@ -16,6 +16,7 @@ import ast
 import contextlib
 import csv
 import dataclasses
+import hashlib
 import importlib.util
 import inspect
 import json
@@ -764,6 +765,11 @@ def state_path(checkpoint: Path) -> Path:
     return checkpoint.with_suffix(".state.npz")
 
 
+def weights_digest(model: keras.Model) -> str:
+    """A fingerprint of a network's weights; a state file holds its model's, so the two cannot be mixed up."""
+    return hashlib.sha256(b"".join(np.ascontiguousarray(w).tobytes() for w in model.get_weights())).hexdigest()
+
+
 def env_snapshot(run: Run) -> tuple[list[dict], np.ndarray] | None:
     """Each env's own state mid-episode (classic-control envs keep it in `.state`), or None."""
     snapshot = []
@@ -814,7 +820,7 @@ def save_checkpoint(path: Path, run: Run, log: RunLog) -> None:
     record = {"config": dataclasses.asdict(run.config), "env_steps": run.env_steps, "episodes": run.episodes,
               "loss": run.loss, "mean_q": run.mean_q, "exploration_rng": run.rng.bit_generator.state,
               "replay_rng": memory.rng.bit_generator.state, "envs": snapshot and snapshot[0],
-              "log": log.state()}  # fmt: skip
+              "log": log.state(), "model_digest": weights_digest(agent.q_network)}  # fmt: skip
     arrays["record"] = np.array(json.dumps(record))
 
     def write_state(tmp):
@@ -855,6 +861,9 @@ def restore(run: Run, log: RunLog, checkpoint: Path) -> str | None:
     agent = run.agent
     with contextlib.closing(make_env(run.config.env_id)) as env:
         saved_network = load_q_network(checkpoint, env)  # refuses a network made for another env
+    if record.get("model_digest", weights_digest(saved_network)) != weights_digest(saved_network):
+        raise ValueError(f"cannot resume from {checkpoint}: it and {state_path(checkpoint).name} are from different "
+                         "saves (one was cut short); resume from another checkpoint.")  # fmt: skip
     try:
         agent.q_network.set_weights(saved_network.get_weights())
         agent.target_network.set_weights([arrays[f"target_{i}"] for i in range(len(agent.target_network.weights))])

@@ -51,5 +51,17 @@ def test_total_steps_rounds_up_to_whole_vector_steps_and_says_so(tmp_path):
     assert "rounded up to a multiple of num_envs" in dqn.field_docs(dqn.Settings)["total_steps"]
 
 
+# 5. A checkpoint's model and state belong together.
+def test_a_model_and_a_state_from_different_saves_are_refused(finished, tmp_path, capsys):
+    models, plots, log = copy_of(finished, tmp_path)
+    last = models / log.last_checkpoint.name
+    shutil.copyfile(sorted(models.glob("episode_*.keras"))[1], last)  # as a kill between the two saves would leave
+    before = files(tmp_path)
+    code, _, err = main_lines(["train", "--resume", str(last), "--total-steps", "4000", "--quiet",
+                               "--plots-dir", str(plots)], capsys)  # fmt: skip
+    assert code == 2 and len(err) == 1 and "are from different saves" in err[0], err
+    assert files(tmp_path) == before
+
+
 def test_target_sync_every_says_it_counts_gradient_steps():
     assert "Gradient steps (not env steps)" in dqn.field_docs(dqn.Settings)["target_sync_every"]
