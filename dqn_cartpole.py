@@ -22,6 +22,7 @@ import inspect
 import json
 import math
 import os
+import shutil
 import signal
 import sys
 import time
@@ -558,14 +559,21 @@ class RunLog(Bookkeeping):
         super().__init__()
         self.config, self.paths = config, paths
         self.threshold = gym.spec(config.env_id).reward_threshold  # 475 for CartPole-v1
-        self.rows: list[dict] = []
+        self.rows: list[dict] = []  # one per episode
+        self.final_rows: list[dict] = []  # an evaluation at a budget's end, after the last episode: in the CSV only
         self.checkpoints: list[int] = []  # episodes with a checkpoint, for the plot
         self.best_eval, self.best_check, self.best_episode = -math.inf, -math.inf, None
         self.passed_check = False
         self.screen_step: int | None = None  # the first screen at the threshold
         self.solved_step: int | None = None  # the first passed check
         self.next_eval = config.eval_every
+        self.last_eval_step: int | None = None  # the env step of the last evaluation
+        self.best_digest: str | None = None  # weights_digest of the network in best.keras
+        self.best_due = False  # best.keras is saved at the end of the step, with the step's bookkeeping done
         self.signal: int | None = None  # the signal that stopped training, if any
+        self.resumed_from: Path | None = None  # the checkpoint this run resumed from, never overwritten
+        self.resumed_at: tuple[int, int] | None = None  # its episodes and env steps
+        self.best_here = False  # whether best.keras in the models folder holds best_digest's network
         self.last_checkpoint: Path | None = None  # written by finish()
         self.started = time.perf_counter()
         # The screen and the check play fixed seeds of their own: a check never replays the screen.
@@ -577,19 +585,19 @@ class RunLog(Bookkeeping):
         self.writer = tf.summary.create_file_writer(tensorboard) if tensorboard else None
 
     SAVED = ("rows", "checkpoints", "best_eval", "best_check", "best_episode", "passed_check", "screen_step",
-             "solved_step", "next_eval")  # fmt: skip
+             "solved_step", "next_eval", "last_eval_step", "best_digest", "final_rows")  # fmt: skip
 
     def state(self) -> dict:
         """What resuming needs to carry the log on (JSON)."""
         return {name: getattr(self, name) for name in self.SAVED} | {"wall_seconds": self.seconds()}
 
     def load(self, state: dict, run: Run) -> None:
-        for name in self.SAVED:
-            setattr(self, name, state[name])
+        for name in self.SAVED:  # the last three are absent from older checkpoints
+            setattr(self, name, state.get(name, getattr(self, name)) if name in self.SAVED[-3:] else state[name])
         self.started = time.perf_counter() - state["wall_seconds"]
         self.bar.reset(total=self.config.episodes)
-        self.bar.update(len(self.rows))
-        if self.passed_check:  # resuming a run that had passed: it goes on with the smaller steps
+        self.bar.update(run.episodes)
+        if self.passed_check:  # resuming a run that had passed: it goes on with the smaller steps (the state wins)
             self.slow_down(run)
 
     def seconds(self) -> float:
@@ -602,10 +610,8 @@ class RunLog(Bookkeeping):
     def episodes_finished(self, run: Run, returns: np.ndarray, lengths: np.ndarray, epsilon: float) -> None:
         first = run.episodes - len(returns) + 1
         for episode, episode_return, length in zip(range(first, run.episodes + 1), returns, lengths):
-            self.rows.append({"episode": episode, "env_steps": run.env_steps, "return": float(episode_return),
-                              "length": int(length), "epsilon": round(epsilon, 4), "loss": _rounded(run.loss),
-                              "mean_q": _rounded(run.mean_q), "eval_return": "", "check_return": "",
-                              "wall_seconds": round(self.seconds(), 3)})  # fmt: skip
+            self.rows.append(self.row(run, episode=episode, **{"return": float(episode_return)}, length=int(length),
+                                      epsilon=round(epsilon, 4)))  # fmt: skip
             self.to_tensorboard(run, self.rows[-1])
         self.bar.update(len(returns))
         recent = [row["return"] for row in self.rows[-20:]]
@@ -618,6 +624,13 @@ class RunLog(Bookkeeping):
         # (The episode count passed a multiple of checkpoint_every during this step.)
         if (first - 1) // self.config.checkpoint_every != run.episodes // self.config.checkpoint_every:
             self.save(run, self.paths.checkpoint(run.episodes))
+        self.save_best_if_due(run)
+
+    def row(self, run: Run, **fields) -> dict:
+        """A CSV row at this env step; one holding only a final evaluation leaves the episode's fields empty."""
+        return {name: "" for name in LOG_FIELDS} | fields | {
+            "env_steps": run.env_steps, "loss": _rounded(run.loss), "mean_q": _rounded(run.mean_q),
+            "wall_seconds": round(self.seconds(), 3)}  # fmt: skip
 
     def greedy_mean(self, run: Run, seeds_and_envs: tuple[list[int], list[gym.Env]]) -> float:
         seeds, envs = seeds_and_envs
@@ -626,16 +639,22 @@ class RunLog(Bookkeeping):
         return float(np.mean(run_episodes(run.agent.greedy_actions, envs, seeds)))
 
     def evaluate(self, run: Run) -> None:
-        """The screen; at the threshold the larger check; and best.keras."""
-        row = self.rows[-1] if self.rows else {}
+        """The screen; at the threshold the larger check; and best.keras. Logged on the row of this env step."""
+        if self.rows and self.rows[-1]["env_steps"] == run.env_steps:
+            row = self.rows[-1]
+        else:  # the final evaluation, steps after the last episode: a row of its own
+            row = self.row(run)
+            self.final_rows.append(row)
+        self.last_eval_step = run.env_steps
         row["eval_return"] = screen = self.greedy_mean(run, self.screen)
+        self.scalars(run.env_steps, {"eval/screen_return": screen})
         at_threshold = self.threshold is not None and screen >= self.threshold
         if at_threshold and self.screen_step is None:
             self.screen_step = run.env_steps
             self.say(f"screen: greedy evaluation {screen:.1f} >= {self.threshold:g} at episode {run.episodes}, env "
                      f"step {run.env_steps}; checking over {self.config.confirm_episodes} other episodes")  # fmt: skip
         if at_threshold and not self.passed_check:
-            row["check_return"] = check = self.greedy_mean(run, self.check)
+            row["check_return"] = check = self.checked(run)
             if check >= self.threshold:
                 self.pass_check(run, screen, check)
                 return
@@ -645,9 +664,14 @@ class RunLog(Bookkeeping):
             # Once a check has passed, best.keras only gives way to a model whose own check is as good.
             check = -math.inf
             if self.passed_check:
-                row["check_return"] = check = self.greedy_mean(run, self.check)
+                row["check_return"] = check = self.checked(run)
             if check >= self.best_check:
                 self.save_best(run, screen, check)
+
+    def checked(self, run: Run) -> float:
+        check = self.greedy_mean(run, self.check)
+        self.scalars(run.env_steps, {"eval/check_return": check})
+        return check
 
     def pass_check(self, run: Run, screen: float, check: float) -> None:
         self.passed_check, self.solved_step = True, run.env_steps
@@ -671,34 +695,66 @@ class RunLog(Bookkeeping):
 
     def save_best(self, run: Run, screen: float, check: float) -> None:
         self.best_eval, self.best_check, self.best_episode = screen, check, run.episodes
-        self.save(run, self.paths.best)
+        self.best_digest, self.best_due, self.best_here = weights_digest(run.agent.q_network), True, True
+
+    def save_best_if_due(self, run: Run) -> None:
+        """best.keras, saved after the step's periodic checkpoint: a resume from it repeats and skips nothing."""
+        if self.best_due:
+            self.best_due = False
+            self.save(run, self.paths.best)
 
     def save(self, run: Run, path: Path) -> None:
         if path != self.paths.best and run.episodes not in self.checkpoints:
             self.checkpoints.append(run.episodes)
         save_checkpoint(path, run, self)
         if path != self.paths.best:
-            write_log(self.paths.log, self.rows)
+            write_log(self.paths.log, self.csv_rows())
+
+    def csv_rows(self) -> list[dict]:
+        """The episodes' rows, and the final evaluations' rows in their place (by env step)."""
+        return sorted(self.rows + self.final_rows, key=lambda row: row["env_steps"])  # stable: episodes first
+
+    def scalars(self, step: int, values: dict[str, float]) -> None:
+        if self.writer is not None:
+            with self.writer.as_default(step=step):
+                for name, value in values.items():
+                    tf.summary.scalar(name, value)
 
     def to_tensorboard(self, run: Run, row: dict) -> None:
-        """Scalars named as CleanRL names them, against env steps."""
-        if self.writer is None:
-            return
-        with self.writer.as_default(step=run.env_steps):
-            tf.summary.scalar("charts/episodic_return", row["return"])
-            tf.summary.scalar("charts/epsilon", row["epsilon"])
-            tf.summary.scalar("charts/SPS", run.env_steps / self.seconds())
-            if row["loss"] != "":
-                tf.summary.scalar("losses/td_loss", row["loss"])
-                tf.summary.scalar("losses/q_values", row["mean_q"])
+        """An episode's scalars, named and meant as CleanRL's, against env steps."""
+        values = {"charts/episodic_return": row["return"], "charts/episodic_length": row["length"],
+                  "charts/epsilon": row["epsilon"], "charts/SPS": run.env_steps / self.seconds()}  # fmt: skip
+        self.scalars(run.env_steps, values)
+
+    def record_updates(self, run: Run) -> None:
+        """TensorBoard: the loss and Q of each compiled update (train_every env steps), at its env step."""
+        learn = run.agent.learn
+
+        def learn_and_record(batches: Batch) -> tuple[float, float]:
+            loss, mean_q = learn(batches)
+            # Not CleanRL's losses/q_values (the mean Q(s, a) of the actions taken): the mean max_a Q(s, a) of
+            # the call's last mini-batch after its updates. td_loss is the mean over the call's gradient steps.
+            self.scalars(run.env_steps, {"losses/td_loss": loss, "losses/mean_max_q": mean_q})
+            return loss, mean_q
+
+        run.agent.learn = learn_and_record
 
     def finish(self, run: Run) -> None:
         """After the loop: an evaluation if the run ended on its budget, the last checkpoint, CSV, plot."""
-        if self.signal is None and not (self.rows and self.rows[-1]["eval_return"] != ""):
-            self.evaluate(run)  # so every finished run has a best.keras
-        self.last_checkpoint = self.paths.checkpoint(run.episodes)
-        self.save(run, self.last_checkpoint)
-        fig = plot_rewards(self.rows, self.threshold, self.checkpoints, self.best_episode)
+        if self.signal is None and self.last_eval_step != run.env_steps:
+            self.evaluate(run)  # every run that ends on its budget ends with an evaluation of its last network
+        path = self.paths.checkpoint(run.episodes)
+        if self.resumed_at == (run.episodes, run.env_steps) and self.signal is not None:
+            path = self.resumed_from  # stopped before the resume's first step: that checkpoint holds this state
+        elif self.resumed_at is not None and self.resumed_at[0] == run.episodes:  # no episode since the resume:
+            path = path.with_name(f"{path.stem}_step_{run.env_steps}.keras")  # a name of its own; the old one stays
+        self.last_checkpoint = path
+        if path == self.resumed_from:
+            write_log(self.paths.log, self.csv_rows())
+        else:
+            self.save(run, path)
+        self.save_best_if_due(run)
+        fig = plot_rewards(self.csv_rows(), self.threshold, self.checkpoints, self.best_episode)
         atomic_write(self.paths.plot, fig.savefig)
         self.bar.close()
         for env in self.screen[1] + self.check[1]:
@@ -708,10 +764,10 @@ class RunLog(Bookkeeping):
 
     @contextlib.contextmanager
     def stopping_on_signals(self):
-        """SIGINT (Ctrl-C) and SIGTERM end training after the current step, not in the middle of it."""
+        """SIGINT (Ctrl-C) and SIGTERM end training after the current step, not in the middle of it; saves finish."""
 
         def handler(signum, frame):
-            self.signal, self.stop = signum, True
+            self.signal, self.stop = self.signal or signum, True
 
         previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
@@ -731,17 +787,67 @@ def train_and_save(config: Settings, models_dir="models", plots_dir="plots", res
     check_settings(config)
     paths = RunPaths(Path(models_dir), Path(plots_dir))
     paths.prepare(fresh=resume is None, overwrite=overwrite)
-    run = new_run(config)
     log = RunLog(config, paths, progress, tensorboard)
-    if resume is not None:
-        note = restore(run, log, Path(resume))
-        if note:
-            log.say(note)
-    with log.stopping_on_signals():
+    with log.stopping_on_signals():  # from here a signal ends training after its step, and the saves complete
+        run = new_run(config)
+        if resume is not None:
+            note = restore(run, log, Path(resume))
+            resume_here(run, log, Path(resume), overwrite)
+            if note:
+                log.say(note)
+        if log.writer is not None:
+            log.record_updates(run)
         train(run, log)
-    log.finish(run)
+        log.finish(run)
     run.envs.close()
     return log
+
+
+def resume_here(run: Run, log: RunLog, checkpoint: Path, overwrite: bool) -> None:
+    """Refuse a resume that cannot train on, or one that would mix two runs in the models folder."""
+    config, name = log.config, checkpoint.name
+    if log.passed_check and config.early_stop:
+        raise ValueError(f"{name} comes from a run that passed its check at env step {log.solved_step} and so stops "
+                         "there; pass --no-early-stop to train it on with the solved_* step sizes.")  # fmt: skip
+    if (run.env_steps >= config.total_steps or run.episodes >= config.episodes) and log.last_eval_step == run.env_steps:
+        raise ValueError(f"{name} is at episode {run.episodes}, env step {run.env_steps}: already at the budget "
+                         f"(episodes {config.episodes}, total_steps {config.total_steps}); raise --episodes or "
+                         "--total-steps to train on.")  # fmt: skip
+    later = later_files(log, checkpoint, run.env_steps)
+    if later:
+        aside = log.paths.models_dir / f"after_{checkpoint.stem}_{time.strftime('%Y%m%d-%H%M%S')}"
+        if not overwrite:
+            raise ValueError(f"{len(later)} checkpoints in {log.paths.models_dir} ({later[0].name}, ...) are from "
+                             f"after {name}, where this resume goes another way; pass --overwrite to move them into "
+                             f"{aside}/, or --models-dir DIR to resume into another folder.")  # fmt: skip
+        aside.mkdir()
+        for path in later:
+            for file in (path, state_path(path)):
+                if file.exists():
+                    os.replace(file, aside / file.name)
+        log.say(f"note: moved {len(later)} checkpoints from after {name} into {aside}/")
+    log.resumed_from, log.resumed_at = checkpoint, (run.episodes, run.env_steps)
+    log.best_here = log.paths.best.is_file() and file_digest(log.paths.best) == log.best_digest
+    source = checkpoint.parent / "best.keras"
+    if not log.best_here and log.best_digest and file_digest(source) == log.best_digest:
+        for file in (source, state_path(source)):  # resumed into another folder: its best.keras comes along
+            atomic_write(log.paths.models_dir / file.name, lambda tmp, file=file: shutil.copyfile(file, tmp))
+        log.best_here = True
+    if log.passed_check:
+        log.say(f"note: this run passed its check at env step {log.solved_step}, so it trains on with learning "
+                f"rate {config.solved_learning_rate:g} and target tau {config.solved_target_tau:g} (the solved_* "
+                "settings; learning_rate and target_tau apply before a check passes)")  # fmt: skip
+
+
+def later_files(log: RunLog, checkpoint: Path, env_steps: int) -> list[Path]:
+    """Checkpoints in the models folder saved after `checkpoint`'s state, and a best.keras its run did not save."""
+    later = [path for path in sorted(log.paths.models_dir.glob("episode_*.keras"))
+             if not path.samefile(checkpoint) and saved_env_steps(path) > env_steps]  # fmt: skip
+    best = log.paths.best
+    known = log.best_digest is not None or log.best_episode is None  # older checkpoints do not know it
+    if best.is_file() and not best.samefile(checkpoint) and known and file_digest(best) != log.best_digest:
+        later.append(best)
+    return later
 
 
 # --------------------------------------------------------------------------------------
@@ -768,6 +874,22 @@ def state_path(checkpoint: Path) -> Path:
 def weights_digest(model: keras.Model) -> str:
     """A fingerprint of a network's weights; a state file holds its model's, so the two cannot be mixed up."""
     return hashlib.sha256(b"".join(np.ascontiguousarray(w).tobytes() for w in model.get_weights())).hexdigest()
+
+
+def file_digest(path: Path) -> str | None:
+    try:
+        return weights_digest(load_q_network(path))
+    except ValueError:  # missing or unreadable
+        return None
+
+
+def saved_env_steps(checkpoint: Path) -> int:
+    """The env step a checkpoint was saved at, or -1 without a readable state."""
+    try:
+        with np.load(state_path(checkpoint), allow_pickle=False) as state:
+            return int(json.loads(str(state["record"]))["env_steps"])
+    except Exception:
+        return -1
 
 
 def env_snapshot(run: Run) -> tuple[list[dict], np.ndarray] | None:
@@ -868,7 +990,7 @@ def restore(run: Run, log: RunLog, checkpoint: Path) -> str | None:
         agent.q_network.set_weights(saved_network.get_weights())
         agent.target_network.set_weights([arrays[f"target_{i}"] for i in range(len(agent.target_network.weights))])
         for i, variable in enumerate(agent.optimizer.variables):
-            if variable is not agent.optimizer.learning_rate:  # a --learning-rate given now wins
+            if variable is not agent.optimizer.learning_rate:  # the settings' rate, see RunLog.load
                 variable.assign(arrays[f"optimizer_{i}"])
         memory_fields = [f"memory_{name}" for name in Transition._fields]  # absent while the memory was empty
         memory = [arrays[name] for name in memory_fields] if memory_fields[0] in arrays else []
@@ -925,11 +1047,16 @@ def plot_rewards(rows: list[dict], threshold: float | None, checkpoints: list[in
     """The training curve: returns, rolling mean, greedy evaluations, threshold, checkpoints."""
     from matplotlib.figure import Figure  # imported here: only needed once training is done
 
-    xs = np.array([r[x] for r in rows])
-    returns = np.array([r["return"] for r in rows], dtype=float)
+    episodes = [r for r in rows if r["episode"] != ""]  # not a final evaluation's row of its own
+    xs = np.array([r[x] for r in episodes])
+    returns = np.array([r["return"] for r in episodes], dtype=float)
     window = 20
     rolling = np.array([returns[max(0, i - window + 1) : i + 1].mean() for i in range(len(returns))])
-    evals = [(r[x], r["eval_return"], r["episode"]) for r in rows if r["eval_return"] != ""]
+    evals, episode = [], 0  # (x, eval_return, the episode count then)
+    for r in rows:
+        episode = r["episode"] or episode
+        if r["eval_return"] != "":
+            evals.append((r[x] if r[x] != "" else episode, r["eval_return"], episode))
     fig = Figure(figsize=(9, 4.5), layout="constrained")
     ax = fig.subplots()
     ax.plot(xs, returns, color="tab:blue", alpha=0.3, lw=1, label="return per episode")
@@ -940,12 +1067,12 @@ def plot_rewards(rows: list[dict], threshold: float | None, checkpoints: list[in
     if threshold is not None:
         ax.axhline(threshold, color="tab:green", ls="--", lw=1, label=f"solved ({threshold:g})")
     saved = set(checkpoints)
-    marks = [r[x] for r in rows if r["episode"] in saved]
+    marks = [r[x] for r in episodes if r["episode"] in saved]
     if marks:
         ax.plot(marks, np.full(len(marks), ax.get_ylim()[0]), "|", color="gray", ms=12, label="checkpoint")
-    best = [e for e in evals if e[2] == best_episode]
+    best = sorted((e for e in evals if e[2] == best_episode), key=lambda e: e[1])  # the best one at that count
     if best:
-        ax.plot(best[0][0], best[0][1], "*", color="tab:red", ms=16, label=f"best.keras (episode {best_episode})")
+        ax.plot(best[-1][0], best[-1][1], "*", color="tab:red", ms=16, label=f"best.keras (episode {best_episode})")
     ax.set(xlabel=x.replace("_", " "), ylabel="return", title="DQN training")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)
@@ -1053,7 +1180,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", metavar="CHECKPOINT",
                    help="continue a run from any checkpoint it wrote, exactly where it was: weights, target "
                         "network, optimizer, replay memory, random streams, episodes in progress and the CSV "
-                        "(its saved settings apply; flags given override them)")  # fmt: skip
+                        "(its saved settings apply, flags given override them; after a passed check the solved_* "
+                        "rates apply, and an early-stopped run needs --no-early-stop)")  # fmt: skip
     t.add_argument("--tensorboard", metavar="DIR", help="also write TensorBoard scalars to DIR")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     add_config_flags(t)
@@ -1102,7 +1230,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"continue with: python dqn_cartpole.py train --resume {log.last_checkpoint}")
         return 128 + log.signal
     best = f"best greedy evaluation {log.best_eval:.1f} at episode {log.best_episode}"
-    print(f"done: {len(log.rows)} episodes; {best} -> {log.paths.best}")
+    where = f"-> {log.paths.best}" if log.best_here else f"(not in {log.paths.models_dir}: saved before the resume)"
+    print(f"done: {len(log.rows)} episodes; {best} {where}")
     print(f"log: {log.paths.log}  plot: {log.paths.plot}")
     return 0
 

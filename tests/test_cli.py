@@ -30,7 +30,8 @@ def test_train_writes_checkpoints_best_plot_and_log(tmp_path):
     assert {"episode", "env_steps", "return", "epsilon", "loss", "mean_q", "eval_return", "wall_seconds"} <= set(
         rows[0]
     )
-    assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))
+    episodes = [int(r["episode"]) for r in rows if r["episode"]]  # not the final evaluation's row, if any
+    assert episodes == list(range(1, len(episodes) + 1)) and len(rows) - len(episodes) <= 1
     assert any(r["eval_return"] for r in rows) and any(not r["eval_return"] for r in rows)
     assert not list(tmp_path.rglob(".*"))  # no temporary file left behind
     # Nothing but our own lines: no TensorFlow start-up log, no traceback.

@@ -124,4 +124,4 @@ def test_training_on_after_the_check_passes_slows_the_learner_once_and_a_resume_
 def test_a_run_that_ends_on_its_budget_ends_with_an_evaluation_and_a_best_model(tmp_path):
     config = dqn.Settings(total_steps=1200, learning_starts=256, eval_every=10**6, eval_episodes=2)
     log = dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False)
-    assert log.rows[-1]["eval_return"] != "" and (tmp_path / "m" / "best.keras").is_file()
+    assert log.csv_rows()[-1]["eval_return"] != "" and (tmp_path / "m" / "best.keras").is_file()

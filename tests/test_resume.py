@@ -89,7 +89,8 @@ def test_a_periodic_checkpoint_resumes_exactly_too(tmp_path, uninterrupted):
     periodic = sorted(models.glob("episode_*.keras"))[1]
     for path in (plots / "training_log.csv", *models.glob("best.*")):
         path.unlink()  # resume must not need anything but the checkpoint
-    resumed = dqn.train_and_save(DEFAULT, models, plots, resume=periodic, progress=False)
+    # --overwrite: the later checkpoints of the first go are set aside (an older checkpoint is refused without it)
+    resumed = dqn.train_and_save(DEFAULT, models, plots, resume=periodic, overwrite=True, progress=False)
     assert rows_without_wall_time(plots) == expected_rows
     assert all(np.array_equal(a, b) for a, b in zip(final_weights(resumed), expected_weights, strict=True))
 
