@@ -1,7 +1,9 @@
 """Resume, budgets, the final evaluation and TensorBoard do what they say, on every path (issue 19)."""
 
 import dataclasses
+import os
 import shutil
+import signal
 
 import numpy as np
 import pytest
@@ -198,3 +200,18 @@ def test_best_keras_is_saved_after_its_steps_periodic_checkpoint(tmp_path):
 
 def test_target_sync_every_says_it_counts_gradient_steps():
     assert "Gradient steps (not env steps)" in dqn.field_docs(dqn.Settings)["target_sync_every"]
+
+
+# 8. A signal during the run's set-up or its saves still ends with a checkpoint, the CSV and the plot.
+def test_a_signal_during_set_up_still_saves_a_resumable_checkpoint(tmp_path, monkeypatch):
+    make_run = dqn.new_run
+
+    def interrupted_set_up(config):
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C while TensorFlow builds the networks
+        return make_run(config)
+
+    monkeypatch.setattr(dqn, "new_run", interrupted_set_up)
+    log = dqn.train_and_save(SMALL, tmp_path / "m", tmp_path / "p", progress=False)
+    assert log.signal == signal.SIGINT and log.last_checkpoint.name == "episode_0000.keras"
+    assert dqn.load_state(log.last_checkpoint)[1]["env_steps"] == 0
+    assert (tmp_path / "p" / "training_log.csv").is_file() and (tmp_path / "p" / "rewards.png").is_file()
