@@ -788,7 +788,8 @@ def train_and_save(config: Settings, models_dir="models", plots_dir="plots", res
     paths = RunPaths(Path(models_dir), Path(plots_dir))
     paths.prepare(fresh=resume is None, overwrite=overwrite)
     log = RunLog(config, paths, progress, tensorboard)
-    with log.stopping_on_signals():  # from here a signal ends training after its step, and the saves complete
+    # From here on a signal (set-up included) ends training after its step, and the saves complete.
+    with log.stopping_on_signals():
         run = new_run(config)
         if resume is not None:
             note = restore(run, log, Path(resume))
