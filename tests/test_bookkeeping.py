@@ -125,13 +125,14 @@ def test_resuming_a_passed_run_says_which_rates_it_trains_with(tmp_path, always_
     capsys.readouterr()
     on = dataclasses.replace(config, early_stop=False, learning_rate=0.005)
     dqn.train_and_save(on, tmp_path / "m", tmp_path / "p", resume=log.last_checkpoint, progress=False)
-    assert "trains on with learning rate 0.0001 and target tau 0.002" in capsys.readouterr().out
-    assert np.isclose(always_solved[-1].optimizer.learning_rate.numpy(), 1e-4)  # the state wins, and said so
+    rates = f"trains on with learning rate {config.solved_learning_rate:g} and target tau {config.solved_target_tau:g}"
+    assert rates in capsys.readouterr().out and config.solved_learning_rate != 0.005
+    assert np.isclose(always_solved[-1].optimizer.learning_rate.numpy(), config.solved_learning_rate)  # the state wins
 
-    faster = dataclasses.replace(on, solved_learning_rate=3e-4, total_steps=2400)
+    faster = dataclasses.replace(on, solved_learning_rate=2e-4, total_steps=2400)
     again = dqn.train_and_save(faster, tmp_path / "m", tmp_path / "p", resume=log.last_checkpoint, progress=False,
                                overwrite=True)  # fmt: skip
-    assert np.isclose(always_solved[-1].optimizer.learning_rate.numpy(), 3e-4) and again.passed_check
+    assert np.isclose(always_solved[-1].optimizer.learning_rate.numpy(), 2e-4) and again.passed_check
 
 
 # 4. Budgets are exact: --episodes N gives N rows and N counted episodes; --total-steps rounds up to whole steps.
