@@ -123,9 +123,14 @@ def summary(results: list[dict]) -> dict:
     }
 
 
+def shown(name: str, flags: list[str]) -> str:
+    """A setting's flags as the tables show them: its own, on top of BEFORE unless it is today's defaults."""
+    return "(today's defaults)" if name == "defaults" else " ".join(["BEFORE", *flags])
+
+
 def setting_table(name: str, flags: list[str], results: list[dict]) -> str:
     s = summary(results)
-    lines = [f"\n### {name}: `{' '.join(flags) or '(defaults)'}`\n", "| seed | S (env steps) | share >= 475 |",
+    lines = [f"\n### {name}: `{shown(name, flags)}`\n", "| seed | S (env steps) | share >= 475 |",
              "| ---: | ---: | ---: |"]  # fmt: skip
     for r in results:
         cells = f"{r['step']:,} | {r['share']:.0%} of {r['count']}" if r["solved"] else "not solved | 0%"
@@ -142,7 +147,7 @@ def frontier_table(all_results: dict[str, tuple[list[str], list[dict]]]) -> str:
         s = summary(results)
         seeds = " ".join(str(r["seed"]) for r in results)
         median_s = f"{s['median']:,.0f}" if s["median"] is not None else f"{s['solved']}/{len(results)} solved"
-        lines.append(f"| {name} | `{' '.join(flags) or '(defaults)'}` | {seeds} | {median_s} | {s['worst']:.0%} | "
+        lines.append(f"| {name} | `{shown(name, flags)}` | {seeds} | {median_s} | {s['worst']:.0%} | "
                      f"{s['staying']}/{len(results)} | {s['seconds']:.0f} |")  # fmt: skip
     return "\n".join(lines)
 
