@@ -75,7 +75,7 @@ def compiled(function, *arguments: tuple[tuple, tf.DType]):
 # Part 1: the algorithm, piece by piece; each heading names the notebook section that explains it.
 
 
-# 1. Configuration: every hyperparameter, each also a flag (--target-tau for target_tau). Notebook §10.
+# Configuration (notebook §10): every hyperparameter, each also a flag (--target-tau for target_tau).
 @dataclasses.dataclass
 class Config:
     env_id: str = "CartPole-v1"
@@ -126,7 +126,7 @@ class Config:
     """Factor applied to epsilon after every episode by the 'episode' schedule."""
 
 
-# 2. The environments: num_envs copies stepped side by side by Gymnasium's vector API. Notebook §4.
+# The environments (notebook §4): num_envs copies stepped side by side by Gymnasium's vector API.
 def make_envs(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
     """Vectorised envs with same-step autoreset, recording each episode's return and length."""
     # Same-step autoreset: an env whose episode ends is reset in that same step, which returns the new episode's
@@ -145,7 +145,7 @@ def final_observations(next_states: np.ndarray, info: dict) -> np.ndarray:
     return final
 
 
-# 3. Experience replay: a bounded memory of transitions, sampled in random mini-batches. Notebook §5.
+# Experience replay (notebook §5): a bounded memory of transitions, sampled in random mini-batches.
 # Training on random old transitions rather than the last few breaks the correlation between
 # consecutive steps that makes Q-learning with a network unstable.
 class Transition(NamedTuple):
@@ -186,8 +186,9 @@ class ReplayMemory:
         picked = (self.transitions[i] for i in np.concatenate(picks))
         states, actions, next_states, rewards, terminated = zip(*picked)  # one tuple per field
         shape = (batch_size,) if num_batches is None else (num_batches, batch_size)
-        # Each field as one array of that shape (states: with a last axis of the 4 numbers). np.concatenate
-        return Batch(  # joins the many small state arrays far faster than np.array stacks them
+        # Each field as one array of that shape (states: with a last axis of the 4 numbers); np.concatenate
+        # joins the many small state arrays far faster than np.array stacks them.
+        return Batch(
             states=np.concatenate(states).reshape(*shape, -1),
             actions=np.array(actions, np.int32).reshape(shape),
             next_states=np.concatenate(next_states).reshape(*shape, -1),
@@ -196,7 +197,7 @@ class ReplayMemory:
         )
 
 
-# 4. The Q-network (notebook §3): a state in, one Q-value per action out, so a single forward pass scores
+# The Q-network (notebook §3): a state in, one Q-value per action out, so a single forward pass scores
 # every action (the architecture of the Atari DQN paper).
 def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128)) -> keras.Model:
     """An MLP from an observation to a linear Q-value for each action (no hidden layer: a linear Q)."""
@@ -214,7 +215,7 @@ def greedy_policy(q_network: keras.Model):
     return lambda states: greedy(states).numpy()
 
 
-# 5. The TD target: regress Q(s, a) towards r + gamma * Q_target(s', a'), a' the best next action. Notebook §6.
+# The TD target (notebook §6): regress Q(s, a) towards r + gamma * Q_target(s', a'), a' the best next action.
 def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=None):
     """r + gamma * Q_target(s', a'), the bootstrap term dropped only where s' is terminal (a time limit is not).
 
@@ -227,7 +228,7 @@ def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=N
     return rewards + gamma * next_values * (1.0 - terminated)
 
 
-# 6. The update (notebook §7): the loss, a gradient step, the target network's update, and K steps per call.
+# The update (notebook §7): the loss, a gradient step, the target network's update, and K steps per call.
 class DQN:
     """The online Q-network, its target network, the optimiser and the compiled update."""
 
@@ -239,7 +240,7 @@ class DQN:
         self.tau = tf.Variable(config.target_tau, trainable=False)  # a variable: it can change after compiling
         clip = None if math.isinf(config.max_grad_norm) else config.max_grad_norm
         self.optimizer = keras.optimizers.Adam(config.learning_rate, global_clipnorm=clip)
-        self.optimizer.build(self.q_network.trainable_variables)
+        self.optimizer.build(self.q_network.trainable_variables)  # its variables exist before the update compiles
         self.loss_fn = keras.losses.Huber() if config.loss == "huber" else keras.losses.MeanSquaredError()
         # The update, compiled for K mini-batches stacked: each Batch field shaped (K, batch_size, ...).
         states, ints, floats = ((None, None, obs_dim), tf.float32), ((None, None), tf.int32), ((None, None), tf.float32)
@@ -288,7 +289,7 @@ class DQN:
         return float(loss), float(mean_q)
 
 
-# 7. Exploration: epsilon-greedy, with epsilon falling as training goes on. Notebook §8.
+# Exploration (notebook §8): epsilon-greedy, with epsilon falling as training goes on.
 def epsilon_at(config: Config, env_steps: int, episodes: int) -> float:
     """The exploration rate after `env_steps` env steps and `episodes` finished episodes."""
     if config.epsilon_schedule == "episode":  # the tutorial's: a factor per finished episode
@@ -306,7 +307,7 @@ def select_actions(agent: DQN, states: np.ndarray, epsilon: float, rng: np.rando
     return np.where(explore, random_actions, agent.greedy_actions(states))
 
 
-# 8. The training loop. Notebook §9.
+# The training loop (notebook §9).
 @dataclasses.dataclass
 class Run:
     """Everything the next training step depends on: saving it all is what lets a run resume exactly."""
