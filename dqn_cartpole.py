@@ -270,6 +270,7 @@ class DQN:
         # What keeps DQN stable: the target network trails the online one (a hard copy every C
         # steps, or with tau < 1 a small step towards it), so the regression target does not
         # move with every update. Every target_sync_every gradient steps; in between tau is 0.
+        # A 0/1 factor, not an if: the update is compiled, and this keeps it one straight graph.
         synced = tf.cast(self.optimizer.iterations % self.config.target_sync_every == 0, tf.float32)
         tau = synced * self.tau
         for target, online in zip(self.target_network.weights, self.q_network.weights):
@@ -364,7 +365,8 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
         if len(run.memory) >= config.learning_starts and run.env_steps % config.train_every < config.num_envs:
             run.loss, run.mean_q = run.agent.learn(run.memory.sample(config.batch_size, config.steps_per_execution))
         finished = terminated | truncated  # either way the episode is over
-        # --episodes is exact: episodes that finish past it in this last step are neither counted nor logged.
+        # --episodes is exact: episodes that finish past it in this last step are neither counted nor logged
+        # (3 to go and 5 envs ending now: the running count 1, 2, 3, 4, 5 keeps the first 3).
         finished &= np.cumsum(finished) <= config.episodes - run.episodes
         if finished.any():
             run.episodes += int(finished.sum())
