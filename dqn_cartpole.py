@@ -1005,7 +1005,8 @@ def restore(run: Run, log: RunLog, checkpoint: Path) -> str | None:
     agent = run.agent
     with contextlib.closing(make_single_env(run.config.env_id)) as env:
         saved_network = load_q_network(checkpoint, env)  # refuses a network made for another env
-    if record.get("model_digest", weights_digest(saved_network)) != weights_digest(saved_network):
+    digest = weights_digest(saved_network)
+    if record.get("model_digest", digest) != digest:
         raise ValueError(f"cannot resume from {checkpoint}: it and {state_path(checkpoint).name} are from different "
                          "saves (one was cut short); resume from another checkpoint.")  # fmt: skip
     try:

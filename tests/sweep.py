@@ -19,8 +19,6 @@ measured when the present defaults were chosen; "defaults" is the script's defau
 """
 
 import argparse
-import csv
-import re
 import subprocess
 import sys
 import tempfile
@@ -28,9 +26,9 @@ import time
 from pathlib import Path
 from statistics import median
 
-ROOT = Path(__file__).resolve().parents[1]
+from benchmark import SOLVED, dqn, evaluations, read_log, staying_solved  # the same measures
+
 THRESHOLD = 475  # CartPole-v1's reward threshold
-SOLVED = re.compile(r"solved: .* at episode (\d+), env step (\d+), ([\d.]+) s of training")
 
 # name -> extra `train` flags: the settings measured so far (sweep_results.md has their figures). A setting not
 # here can be given on the command line as NAME=FLAGS. D16: Double DQN, 8 gradient steps per call every 16 env steps
@@ -68,8 +66,6 @@ SETTINGS = {
 
 def drive(stay: int, train_args: list[str]) -> int:
     """Run `train TRAIN_ARGS` in this process, ending it `stay` env steps after the first passed check."""
-    sys.path.insert(0, str(ROOT))
-    import dqn_cartpole as dqn
 
     class StayThenStop(dqn.RunLog):
         def pass_check(self, run, screen, check):
@@ -91,15 +87,13 @@ def run_seed(flags: list[str], seed: int, stay: int, give_up: int) -> dict:
         seconds = time.perf_counter() - start
         if result.returncode != 0:
             raise SystemExit(f"training failed: {' '.join(train_args)}\n{result.stderr[-2000:]}")
-        with open(Path(tmp) / "p" / "training_log.csv", newline="") as f:
-            rows = list(csv.DictReader(f))
-    evaluations = [(int(r["env_steps"]), float(r["eval_return"])) for r in rows if r["eval_return"]]
+        rows = read_log(Path(tmp) / "p" / "training_log.csv")
     match = SOLVED.search(result.stdout)
     if match is None:
         return {"seed": seed, "solved": False, "seconds": seconds}
     step = int(match.group(2))
-    later = [value for at, value in evaluations if step < at <= step + stay]
-    share = sum(value >= THRESHOLD for value in later) / len(later) if later else 0.0
+    later = [value for at, value in evaluations(rows) if step < at <= step + stay]
+    share = staying_solved(later, THRESHOLD)[0] if later else 0.0
     return {"seed": seed, "solved": True, "step": step, "share": share, "count": len(later),
             "training": float(match.group(3)), "seconds": seconds}  # fmt: skip
 
