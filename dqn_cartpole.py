@@ -57,18 +57,25 @@ with contextlib.suppress(RuntimeError):  # fixed already where TensorFlow ran an
 CONCRETE_FUNCTIONS = True  # the one speed trick below; tests/benchmark.py prints what it saves
 
 
-def compiled(function, *arguments: tuple[tuple, tf.DType]):
-    """`function` compiled once by XLA for arguments of these (shape, dtype), called with NumPy arrays.
+def compiled(function):
+    """`function` compiled by XLA, called with NumPy arrays: in Part 1, read `compiled(f)` as `f`, only faster.
 
     A call into TensorFlow costs about a millisecond, more than a gradient step of this network: XLA fuses
     the small layers into a few kernels, and a concrete function skips tf.function's argument matching.
+    The first call fixes each argument's dtype and number of axes (the axes' sizes may vary) and compiles.
     """
-    specs = [tf.TensorSpec(shape, dtype) for shape, dtype in arguments]
-    traced = tf.function(function, input_signature=specs, jit_compile=True)
-    if not CONCRETE_FUNCTIONS:
-        return traced
-    concrete = traced.get_concrete_function()
-    return lambda *arrays: concrete(*(tf.constant(a, s.dtype) for a, s in zip(arrays, specs)))
+    signature = None
+
+    def call(*arrays):
+        nonlocal signature
+        if signature is None:
+            specs = [tf.TensorSpec([None] * np.ndim(a), np.asarray(a).dtype) for a in arrays]
+            traced = tf.function(function, input_signature=specs, jit_compile=True)
+            signature = specs, traced.get_concrete_function() if CONCRETE_FUNCTIONS else traced
+        specs, run = signature
+        return run(*(tf.constant(a, spec.dtype) for a, spec in zip(arrays, specs)))
+
+    return call
 
 
 # ======================================================================================
@@ -210,8 +217,7 @@ def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128)) -> ke
 
 def greedy_policy(q_network: keras.Model):
     """A function from a batch of states to argmax_a Q(s, a) for each, one compiled call per batch."""
-    state = ((None, q_network.input_shape[-1]), tf.float32)  # (shape, dtype) of the argument; None: any size
-    greedy = compiled(lambda states: tf.argmax(q_network(states), axis=-1, output_type=tf.int32), state)
+    greedy = compiled(lambda states: tf.argmax(q_network(states), axis=-1, output_type=tf.int32))
     return lambda states: greedy(states).numpy()
 
 
@@ -242,9 +248,7 @@ class DQN:
         self.optimizer = keras.optimizers.Adam(config.learning_rate, global_clipnorm=clip)
         self.optimizer.build(self.q_network.trainable_variables)  # its variables exist before the update compiles
         self.loss_fn = keras.losses.Huber() if config.loss == "huber" else keras.losses.MeanSquaredError()
-        # The update, compiled for K mini-batches stacked: each Batch field shaped (K, batch_size, ...).
-        states, ints, floats = ((None, None, obs_dim), tf.float32), ((None, None), tf.int32), ((None, None), tf.float32)
-        self._learn = compiled(self._gradient_steps, states, ints, states, floats, floats)  # Batch's fields in order
+        self._learn = compiled(self._gradient_steps)  # the update, compiled
         self.greedy_actions = greedy_policy(self.q_network)  # argmax_a Q(s, a) for a batch of states
 
     def td_loss(self, batch: Batch):
@@ -276,12 +280,12 @@ class DQN:
         for target, online in zip(self.target_network.weights, self.q_network.weights):
             target.assign(tau * online + (1.0 - tau) * target)
 
-    def _gradient_steps(self, *fields):
-        stacked = Batch(*fields)  # each field has a leading axis: one mini-batch per gradient step
-        steps, total_loss = tf.shape(stacked.rewards)[0], tf.constant(0.0)
-        for k in tf.range(steps):  # AutoGraph makes this a tf.while_loop: compiled once, not unrolled
-            total_loss += self.gradient_step(Batch(*(f[k] for f in stacked)))
-        mean_q = tf.reduce_mean(tf.reduce_max(self.q_network(stacked.states[-1]), axis=-1))
+    def _gradient_steps(self, states, actions, next_states, rewards, terminated):
+        """A gradient step for each of K mini-batches, stacked: every argument has a leading axis of K."""
+        steps, total_loss = tf.shape(rewards)[0], tf.constant(0.0)
+        for k in tf.range(steps):  # a loop inside the compiled graph (AutoGraph's work), not K Python calls
+            total_loss += self.gradient_step(Batch(states[k], actions[k], next_states[k], rewards[k], terminated[k]))
+        mean_q = tf.reduce_mean(tf.reduce_max(self.q_network(states[-1]), axis=-1))
         return total_loss / tf.cast(steps, tf.float32), mean_q
 
     def learn(self, stacked: Batch) -> tuple[float, float]:
@@ -327,6 +331,7 @@ class Run:
 
 def new_run(config: Config) -> Run:
     """Envs, agent, memory and random streams of a fresh run: independent streams from one seed."""
+    # spawn(4): four child seeds whose random streams do not overlap; generate_state(n): n integers from one.
     network, replay, exploration, env_starts = np.random.SeedSequence(config.seed).spawn(4)
     keras.utils.set_random_seed(int(network.generate_state(1)[0]))  # the networks' first weights
     envs = make_envs(config.env_id, config.num_envs)
