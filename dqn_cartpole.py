@@ -82,7 +82,8 @@ def compiled(function):
 # Part 1: the algorithm, piece by piece; each heading names the notebook section that explains it.
 
 
-# Configuration (notebook §10): every hyperparameter, each also a flag (--target-tau for target_tau).
+# Configuration: every hyperparameter, each also a flag (--target-tau for target_tau); notebook §10 sets them
+# beside the article's.
 @dataclasses.dataclass
 class Config:
     env_id: str = "CartPole-v1"
@@ -90,9 +91,9 @@ class Config:
     seed: int = 0
     """One seed from which every random stream of the run is derived."""
     episodes: int = 1000
-    """Training episodes, exactly (episodes that end past this in the last step are not counted)."""
+    """Stop after this many training episodes (exactly: episodes that end past it in the last step are dropped)."""
     total_steps: int = 100_000
-    """At most this many environment steps over all parallel environments, rounded up to a multiple of num_envs."""
+    """Stop after this many environment steps over all parallel environments (rounded up to a multiple of num_envs)."""
     num_envs: int = 8
     """Environments stepped side by side, so one network call picks every env's action."""
     hidden_units: tuple[int, ...] = (128, 128)
@@ -136,9 +137,8 @@ class Config:
 # The environments (notebook §4): num_envs copies stepped side by side by Gymnasium's vector API.
 def make_envs(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
     """Vectorised envs with same-step autoreset, recording each episode's return and length."""
-    # Same-step autoreset: an env whose episode ends is reset in that same step, which returns the new episode's
-    # first observation and puts the true last one in info["final_obs"]. The default, next-step autoreset, is a
-    # trap for a replay memory: the step after an episode ends ignores its action and returns the reset.
+    # Same-step autoreset: the step that ends an episode returns the next one's first observation and puts the
+    # last in info["final_obs"]. (The default, next-step autoreset, would join two episodes in one transition.)
     envs = gym.make_vec(env_id, num_envs, vectorization_mode="sync",
                         vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})  # fmt: skip
     return gym.wrappers.vector.RecordEpisodeStatistics(envs)
@@ -225,8 +225,7 @@ def greedy_policy(q_network: keras.Model):
 def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=None):
     """r + gamma * Q_target(s', a'), the bootstrap term dropped only where s' is terminal (a time limit is not).
 
-    Plain DQN picks a' = argmax Q_target(s', .). Given `next_q_online`, Double DQN picks a' with the
-    online network instead, so one network's lucky overestimate is not both chosen and believed.
+    Plain DQN picks a' = argmax Q_target(s', .); given `next_q_online`, Double DQN picks it by the online network.
     """
     chooser = next_q_target if next_q_online is None else next_q_online
     next_actions = tf.argmax(chooser, axis=-1, output_type=tf.int32)
@@ -271,9 +270,7 @@ class DQN:
         return loss
 
     def update_target(self):
-        # What keeps DQN stable: the target network trails the online one (a hard copy every C
-        # steps, or with tau < 1 a small step towards it), so the regression target does not
-        # move with every update. Every target_sync_every gradient steps; in between tau is 0.
+        # Every target_sync_every gradient steps: target = tau * online + (1 - tau) * target (tau 1: a copy).
         # A 0/1 factor, not an if: the update is compiled, and this keeps it one straight graph.
         synced = tf.cast(self.optimizer.iterations % self.config.target_sync_every == 0, tf.float32)
         tau = synced * self.tau
@@ -289,7 +286,7 @@ class DQN:
         return total_loss / tf.cast(steps, tf.float32), mean_q
 
     def learn(self, stacked: Batch) -> tuple[float, float]:
-        """One compiled call: a gradient step per mini-batch. Returns the mean TD loss and mean max Q."""
+        """One compiled call: a gradient step per mini-batch. Returns the mean TD loss and the last one's mean max Q."""
         loss, mean_q = self._learn(*stacked)
         return float(loss), float(mean_q)
 
@@ -365,13 +362,12 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
             run.memory.store(*transition)
         run.states = next_states  # where an episode ended, already the next episode's first observation
         run.env_steps += config.num_envs
-        # Learn once per train_every env steps: whenever this step crossed a multiple of it. With 8 envs and
-        # train_every 12, env_steps runs 8, 16, 24, 32, 40, 48 and learns at 16, 24, 40 and 48: 4 calls in 48.
+        # Learn once per train_every env steps: whenever env_steps reached or passed a multiple of it (the
+        # defaults, 8 envs and train_every 16: at env steps 16, 32, 48, ...).
         if len(run.memory) >= config.learning_starts and run.env_steps % config.train_every < config.num_envs:
             run.loss, run.mean_q = run.agent.learn(run.memory.sample(config.batch_size, config.steps_per_execution))
         finished = terminated | truncated  # either way the episode is over
-        # --episodes is exact: episodes that finish past it in this last step are neither counted nor logged
-        # (3 to go and 5 envs ending now: the running count 1, 2, 3, 4, 5 keeps the first 3).
+        # Episodes past config.episodes in this last step are dropped (3 to go and 5 ending: keep the first 3).
         finished &= np.cumsum(finished) <= config.episodes - run.episodes
         if finished.any():
             run.episodes += int(finished.sum())

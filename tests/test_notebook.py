@@ -56,10 +56,10 @@ def test_the_notebook_runs_top_to_bottom(monkeypatch):
     assert os.path.isfile(ROOT / "plots" / "notebook" / "default" / "rewards.png")
     # the loop is shown in pieces: every piece of source on screen is short, and there are many
     sources = displayed_sources(outputs)
-    assert len(sources) >= 10
+    assert len(sources) >= 8  # what Part 1 holds beyond these is named at the break (the last test)
     assert "def train(" in "".join(sources) and "class ReplayMemory" in "".join(sources)
-    # the update in the order it is explained: loss, gradient step, target update, K steps per call, then __init__
-    pieces = ("def td_loss(", "def gradient_step(", "def update_target(", "def _gradient_steps(", "self.tau =")
+    # the update in the order it is explained: loss, gradient step, target update
+    pieces = ("def td_loss(", "def gradient_step(", "def update_target(")
     order = [next(i for i, source in enumerate(sources) if piece in source) for piece in pieces]
     assert order == sorted(order)
     assert max(len(source.splitlines()) for source in sources) <= MAX_SOURCE_LINES
@@ -83,7 +83,7 @@ def test_the_committed_outputs_show_the_script_as_it_is_now():
     outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
     script_lines = {line.strip() for line in SCRIPT.read_text().splitlines()}
     sources = displayed_sources(outputs)  # some join two pieces, some are dedented methods: compare line by line
-    assert len(sources) >= 10
+    assert len(sources) >= 8
     stale = [line for source in sources for line in source.splitlines() if line.strip() not in script_lines]
     assert not stale, f"re-execute the notebook: these lines changed since its outputs were saved: {stale[:3]}"
 
@@ -93,3 +93,34 @@ def test_settings_appear_only_after_section_10_introduces_them():
     cells = nbformat.read(NOTEBOOK, as_version=4).cells
     section_10 = next(i for i, cell in enumerate(cells) if cell.cell_type == "markdown" and "## 10." in cell.source)
     assert not [i for i, cell in enumerate(cells[:section_10]) if "Settings" in cell.source or "preset" in cell.source]
+
+
+def part_1_pieces_not_shown(shown: str) -> set[str]:
+    """Part 1's classes and functions (of a class shown in part: its methods) whose first line was never shown."""
+    script = SCRIPT.read_text()
+    lines = script.splitlines()
+    first, last = (next(i for i, line in enumerate(lines) if line.startswith(m)) for m in ("# Part 1", "# Part 2"))
+    shown_lines = {line.strip() for line in shown.splitlines()}
+    missing = set()
+    for node in ast.parse(script).body:
+        if not isinstance(node, ast.ClassDef | ast.FunctionDef) or not first < node.lineno <= last:
+            continue
+        if lines[node.lineno - 1].strip() in shown_lines:
+            continue
+        methods = [m for m in node.body if isinstance(m, ast.FunctionDef)] if isinstance(node, ast.ClassDef) else []
+        if not methods:
+            missing.add(node.name)
+        for method in methods:
+            if lines[method.lineno - 1].strip() not in shown_lines:
+                missing.add(f"{node.name}.{method.name}")
+    return missing
+
+
+def test_the_notebook_names_what_part_1_holds_that_it_did_not_show():
+    """At the break the learner is sent to Part 1 with a list of what is new there: the list must be the truth."""
+    notebook = nbformat.read(NOTEBOOK, as_version=4)
+    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
+    pointer = next(cell.source for cell in notebook.cells if "New to you there:" in cell.source)
+    listed = pointer.split("New to you there:")[1].split("The plumbing")[0]
+    named = set(listed.split("`")[1::2])
+    assert named == part_1_pieces_not_shown("\n".join(displayed_sources(outputs)))
