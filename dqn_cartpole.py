@@ -99,7 +99,7 @@ class Config:
     hidden_units: tuple[int, ...] = (128, 128)
     """Width of each hidden Dense(relu) layer of the Q-network; none at all makes Q linear in the state."""
     learning_rate: float = 1e-3
-    """Adam's learning rate: the tutorial's alpha."""
+    """Adam's learning rate, as in the article."""
     gamma: float = 0.99
     """Discount factor of future rewards."""
     double_dqn: bool = True
@@ -193,8 +193,7 @@ class ReplayMemory:
         picked = (self.transitions[i] for i in np.concatenate(picks))
         states, actions, next_states, rewards, terminated = zip(*picked)  # one tuple per field
         shape = (batch_size,) if num_batches is None else (num_batches, batch_size)
-        # Each field as one array of that shape (states: with a last axis of the 4 numbers); np.concatenate
-        # joins the many small state arrays far faster than np.array stacks them.
+        # Each field as one array of that shape (states: with a last axis of the 4 numbers).
         return Batch(
             states=np.concatenate(states).reshape(*shape, -1),
             actions=np.array(actions, np.int32).reshape(shape),
@@ -242,10 +241,10 @@ class DQN:
         self.q_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network.set_weights(self.q_network.get_weights())
-        self.tau = tf.Variable(config.target_tau, trainable=False)  # a variable: it can change after compiling
+        self.tau = tf.Variable(config.target_tau, trainable=False)  # a variable: it can change without recompiling
         clip = None if math.isinf(config.max_grad_norm) else config.max_grad_norm
         self.optimizer = keras.optimizers.Adam(config.learning_rate, global_clipnorm=clip)
-        self.optimizer.build(self.q_network.trainable_variables)  # its variables exist before the update compiles
+        self.optimizer.build(self.q_network.trainable_variables)  # Adam's own variables, made before compiling
         self.loss_fn = keras.losses.Huber() if config.loss == "huber" else keras.losses.MeanSquaredError()
         self._learn = compiled(self._gradient_steps)  # the update, compiled
         self.greedy_actions = greedy_policy(self.q_network)  # argmax_a Q(s, a) for a batch of states
@@ -271,7 +270,7 @@ class DQN:
 
     def update_target(self):
         # Every target_sync_every gradient steps: target = tau * online + (1 - tau) * target (tau 1: a copy).
-        # A 0/1 factor, not an if: the update is compiled, and this keeps it one straight graph.
+        # synced is 1.0 on those steps and 0.0 on the others, where tau becomes 0 and the target stays.
         synced = tf.cast(self.optimizer.iterations % self.config.target_sync_every == 0, tf.float32)
         tau = synced * self.tau
         for target, online in zip(self.target_network.weights, self.q_network.weights):
@@ -330,7 +329,7 @@ def new_run(config: Config) -> Run:
     """Envs, agent, memory and random streams of a fresh run: independent streams from one seed."""
     # spawn(4): four child seeds whose random streams do not overlap; generate_state(n): n integers from one.
     network, replay, exploration, env_starts = np.random.SeedSequence(config.seed).spawn(4)
-    keras.utils.set_random_seed(int(network.generate_state(1)[0]))  # the networks' first weights
+    keras.utils.set_random_seed(int(network.generate_state(1)[0]))  # seeds Keras: the networks' first weights
     envs = make_envs(config.env_id, config.num_envs)
     agent = DQN(envs.single_observation_space.shape[0], int(envs.single_action_space.n), config)
     states, _ = envs.reset(seed=env_starts.generate_state(config.num_envs).tolist())  # one seed per env
