@@ -5,9 +5,9 @@
     python dqn_cartpole.py play models/cartpole_dqn.keras
     python dqn_cartpole.py play --random              # the random agent, for comparison
 
-Read Part 1 after the notebook: the algorithm, in the tutorial's order, runnable on its own as
+Read Part 1 after the notebook: the algorithm, in the article's order, runnable on its own as
 `train(new_run(Config()))`. Part 2 is reference: evaluation, checkpoints, resume, the log and plot,
-play and the command line. The plumbing block below the imports is neither: skip it.
+play and the command line. The plumbing block below the imports is reference too.
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ CONCRETE_FUNCTIONS = True  # the one speed trick below; tests/benchmark.py print
 def compiled(function):
     """`function` compiled by XLA, called with NumPy arrays: in Part 1, read `compiled(f)` as `f`, only faster.
 
-    A call into TensorFlow costs about a millisecond, more than a gradient step of this network: XLA fuses
+    A call into TensorFlow costs most of a millisecond, more than a gradient step of this network: XLA fuses
     the small layers into a few kernels, and a concrete function skips tf.function's argument matching.
     The first call fixes each argument's dtype and number of axes (the axes' sizes may vary) and compiles.
     """
@@ -99,7 +99,7 @@ class Config:
     hidden_units: tuple[int, ...] = (128, 128)
     """Width of each hidden Dense(relu) layer of the Q-network; none at all makes Q linear in the state."""
     learning_rate: float = 1e-3
-    """Adam's learning rate, as in the article."""
+    """Adam's learning rate (the article's: 0.01)."""
     gamma: float = 0.99
     """Discount factor of future rewards."""
     double_dqn: bool = True
@@ -109,7 +109,7 @@ class Config:
     batch_size: int = 128
     """Transitions per gradient step."""
     learning_starts: int = 1000
-    """Transitions to collect before the first gradient step (the tutorial's memory length before training)."""
+    """Transitions to collect before the first gradient step (the article's memory length before training)."""
     train_every: int = 16
     """Environment steps between two calls of the compiled update."""
     steps_per_execution: int = 8
@@ -160,7 +160,7 @@ class Transition(NamedTuple):
     action: int
     next_state: np.ndarray
     reward: float
-    terminated: bool  # the tutorial's `done`: a real end (the pole fell or the cart left the track), not a time limit
+    terminated: bool  # the article's `done`: a real end (the pole fell or the cart left the track), not a time limit
 
 
 class Batch(NamedTuple):  # transitions stacked field by field: each (batch_size, ...) or (num_batches, batch_size, ...)
@@ -241,7 +241,7 @@ class DQN:
         self.q_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network.set_weights(self.q_network.get_weights())
-        self.tau = tf.Variable(config.target_tau, trainable=False)  # a variable: it can change without recompiling
+        self.tau = tf.Variable(config.target_tau, trainable=False)  # a variable: can change mid-run, no recompiling
         clip = None if math.isinf(config.max_grad_norm) else config.max_grad_norm
         self.optimizer = keras.optimizers.Adam(config.learning_rate, global_clipnorm=clip)
         self.optimizer.build(self.q_network.trainable_variables)  # Adam's own variables, made before compiling
@@ -255,8 +255,8 @@ class DQN:
         next_q_online = self.q_network(batch.next_states) if self.config.double_dqn else None
         targets = td_targets(batch.rewards, batch.terminated, next_q, self.config.gamma, next_q_online)
         targets = tf.stop_gradient(targets)  # a fixed label, as in supervised learning: no gradient flows into it
-        # Row i's Q-value of the action it took, q[i, actions[i]]: where the tutorial overwrote one entry
-        # of predict's output with the target and fitted all of them, only the taken action is regressed.
+        # Row i's Q-value of the action it took, q[i, actions[i]], is the one regressed: the article got the
+        # same effect by overwriting that entry of predict's output with the target and fitting them all.
         q_taken = tf.gather(self.q_network(batch.states), batch.actions, batch_dims=1)
         return self.loss_fn(targets, q_taken)
 
@@ -279,7 +279,7 @@ class DQN:
     def _gradient_steps(self, states, actions, next_states, rewards, terminated):
         """A gradient step for each of K mini-batches, stacked: every argument has a leading axis of K."""
         steps, total_loss = tf.shape(rewards)[0], tf.constant(0.0)
-        for k in tf.range(steps):  # a loop inside the compiled graph (AutoGraph's work), not K Python calls
+        for k in tf.range(steps):  # a loop inside the compiled graph, not K calls from Python
             total_loss += self.gradient_step(Batch(states[k], actions[k], next_states[k], rewards[k], terminated[k]))
         mean_q = tf.reduce_mean(tf.reduce_max(self.q_network(states[-1]), axis=-1))
         return total_loss / tf.cast(steps, tf.float32), mean_q
@@ -293,7 +293,7 @@ class DQN:
 # Exploration (notebook §8): epsilon-greedy, with epsilon falling as training goes on.
 def epsilon_at(config: Config, env_steps: int, episodes: int) -> float:
     """The exploration rate after `env_steps` env steps and `episodes` finished episodes."""
-    if config.epsilon_schedule == "episode":  # the tutorial's: a factor per finished episode
+    if config.epsilon_schedule == "episode":  # the article's: a factor per finished episode
         return max(config.epsilon_end, config.epsilon_start * config.epsilon_decay**episodes)
     fraction = min(1.0, env_steps / config.epsilon_decay_steps)
     return (1.0 - fraction) * config.epsilon_start + fraction * config.epsilon_end
