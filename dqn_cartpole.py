@@ -206,7 +206,7 @@ class ReplayMemory:
 # The Q-network (notebook §3): a state in, one Q-value per action out, so a single forward pass scores
 # every action (the architecture of the Atari DQN paper).
 def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128)) -> keras.Model:
-    """An MLP from an observation to a linear Q-value for each action (no hidden layer: a linear Q)."""
+    """An MLP from an observation to a linear Q-value for each action (hidden_units=(): Q linear in the state)."""
     inputs = keras.Input(shape=(obs_dim,), name="state")
     x = inputs
     for i, units in enumerate(hidden_units):
@@ -256,7 +256,7 @@ class DQN:
         targets = td_targets(batch.rewards, batch.terminated, next_q, self.config.gamma, next_q_online)
         targets = tf.stop_gradient(targets)  # a fixed label, as in supervised learning: no gradient flows into it
         # Row i's Q-value of the action it took, q[i, actions[i]], is the one regressed: the article got the
-        # same effect by overwriting that entry of predict's output with the target and fitting them all.
+        # nearly the same by overwriting that entry of predict's output with the target and fitting them all.
         q_taken = tf.gather(self.q_network(batch.states), batch.actions, batch_dims=1)
         return self.loss_fn(targets, q_taken)
 
