@@ -71,7 +71,7 @@ def compiled(function):
         if signature is None:
             specs = [tf.TensorSpec([None] * np.ndim(a), np.asarray(a).dtype) for a in arrays]
             traced = tf.function(function, input_signature=specs, jit_compile=True)
-            signature = specs, traced.get_concrete_function() if CONCRETE_FUNCTIONS else traced
+            signature = specs, (traced.get_concrete_function() if CONCRETE_FUNCTIONS else traced)
         specs, run = signature
         return run(*(tf.constant(a, spec.dtype) for a, spec in zip(arrays, specs)))
 
