@@ -23,6 +23,10 @@ def code_cells(notebook) -> list[str]:
     return [cell.source for cell in notebook.cells if cell.cell_type == "code"]
 
 
+def outputs_of(notebook) -> list:
+    return [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
+
+
 def displayed_sources(outputs) -> list[str]:
     """The text of every IPython.display.Code the notebook showed (pygments HTML beside plain text)."""
     return [
@@ -47,7 +51,7 @@ def test_the_notebook_runs_top_to_bottom(monkeypatch):
     notebook = nbformat.read(NOTEBOOK, as_version=4)
     client = NotebookClient(notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}})
     client.execute()  # raises CellExecutionError on the first cell that fails
-    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
+    outputs = outputs_of(notebook)
     assert not [o for o in outputs if o.output_type == "error"]
     assert not ["".join(o.text) for o in outputs if o.output_type == "stream" and o.name == "stderr"]
     images = [o for o in outputs if "image/png" in o.get("data", {}) or "image/gif" in o.get("data", {})]
@@ -80,7 +84,7 @@ def test_the_notebook_maps_the_article_and_offers_exercises():
 def test_the_committed_outputs_show_the_script_as_it_is_now():
     """A stale committed copy would teach code the script no longer has: re-execute it after a change."""
     notebook = nbformat.read(NOTEBOOK, as_version=4)
-    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
+    outputs = outputs_of(notebook)
     script_lines = {line.strip() for line in SCRIPT.read_text().splitlines()}
     sources = displayed_sources(outputs)  # some join two pieces, some are dedented methods: compare line by line
     assert len(sources) >= 8
@@ -119,7 +123,7 @@ def part_1_pieces_not_shown(shown: str) -> set[str]:
 def test_the_notebook_names_what_part_1_holds_that_it_did_not_show():
     """At the break the learner is sent to Part 1 with a list of what is new there: the list must be the truth."""
     notebook = nbformat.read(NOTEBOOK, as_version=4)
-    outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs]
+    outputs = outputs_of(notebook)
     pointer = next(cell.source for cell in notebook.cells if "New to you there:" in cell.source)
     listed = pointer.split("New to you there:")[1].split("The plumbing")[0]
     named = set(listed.split("`")[1::2])
