@@ -82,8 +82,8 @@ def compiled(function):
 # Part 1: the algorithm, piece by piece; each heading names the notebook section that explains it.
 
 
-# Configuration: every hyperparameter, each also a flag (--target-tau for target_tau); notebook §10 sets them
-# beside the article's.
+# Configuration: every hyperparameter, described by the string under it, and each also a flag (--target-tau for
+# target_tau); notebook §10 sets them beside the article's.
 @dataclasses.dataclass
 class Config:
     env_id: str = "CartPole-v1"
@@ -111,13 +111,11 @@ class Config:
     learning_starts: int = 1000
     """Transitions to collect before the first gradient step (the article's memory length before training)."""
     train_every: int = 16
-    """Environment steps between two calls of the compiled update."""
+    """Environment steps between two calls of the compiled update (a multiple of num_envs)."""
     steps_per_execution: int = 8
     """Gradient steps in each compiled call (the Keras name): 8 every 16 env steps is one per 2 env steps."""
-    target_sync_every: int = 1
-    """Gradient steps (not env steps) between two updates of the target network."""
     target_tau: float = 0.02
-    """Each target update sets target = tau * online + (1 - tau) * target: 1.0 is a hard copy."""
+    """After each gradient step, target = tau * online + (1 - tau) * target: 1.0 copies the online network."""
     loss: str = "huber"
     """TD loss: 'huber' or 'mse'."""
     max_grad_norm: float = 1.0
@@ -163,7 +161,7 @@ class Transition(NamedTuple):
     terminated: bool  # the article's `done`: a real end (the pole fell or the cart left the track), not a time limit
 
 
-class Batch(NamedTuple):  # transitions stacked field by field: each (batch_size, ...) or (num_batches, batch_size, ...)
+class Batch(NamedTuple):  # transitions by field: sample stacks (num_batches, batch_size, ...); td_loss takes one
     states: np.ndarray
     actions: np.ndarray
     next_states: np.ndarray
@@ -185,19 +183,17 @@ class ReplayMemory:
         state, next_state = np.asarray(state, np.float32), np.asarray(next_state, np.float32)
         self.transitions.append(Transition(state, int(action), next_state, float(reward), bool(terminated)))
 
-    def sample(self, batch_size: int, num_batches: int | None = None) -> Batch:
-        """A mini-batch of distinct transitions (as random.sample draws); `num_batches` of them stacked."""
+    def sample(self, batch_size: int, num_batches: int = 1) -> Batch:
+        """`num_batches` mini-batches of distinct transitions each (as random.sample draws), stacked."""
         if batch_size > len(self):
             raise ValueError(f"cannot sample {batch_size} transitions from a memory holding {len(self)}.")
-        picks = [self.rng.choice(len(self), batch_size, replace=False) for _ in range(num_batches or 1)]
-        picked = (self.transitions[i] for i in np.concatenate(picks))
-        states, actions, next_states, rewards, terminated = zip(*picked)  # one tuple per field
-        shape = (batch_size,) if num_batches is None else (num_batches, batch_size)
-        # Each field as one array of that shape (states: with a last axis of the 4 numbers).
+        picks = np.concatenate([self.rng.choice(len(self), batch_size, replace=False) for _ in range(num_batches)])
+        states, actions, next_states, rewards, terminated = zip(*(self.transitions[i] for i in picks))  # by field
+        shape = (num_batches, batch_size)  # and a last axis of 4 for the states: -1 below
         return Batch(
-            states=np.concatenate(states).reshape(*shape, -1),
+            states=np.array(states).reshape(*shape, -1),
             actions=np.array(actions, np.int32).reshape(shape),
-            next_states=np.concatenate(next_states).reshape(*shape, -1),
+            next_states=np.array(next_states).reshape(*shape, -1),
             rewards=np.array(rewards, np.float32).reshape(shape),
             terminated=np.array(terminated, np.float32).reshape(shape),
         )
@@ -269,12 +265,9 @@ class DQN:
         return loss
 
     def update_target(self):
-        # Every target_sync_every gradient steps: target = tau * online + (1 - tau) * target (tau 1: a copy).
-        # synced is 1.0 on those steps and 0.0 on the others, where tau becomes 0 and the target stays.
-        synced = tf.cast(self.optimizer.iterations % self.config.target_sync_every == 0, tf.float32)
-        tau = synced * self.tau
+        # Polyak averaging: target = tau * online + (1 - tau) * target, weight by weight (tau 1: a copy).
         for target, online in zip(self.target_network.weights, self.q_network.weights):
-            target.assign(tau * online + (1.0 - tau) * target)
+            target.assign(self.tau * online + (1.0 - self.tau) * target)
 
     def _gradient_steps(self, states, actions, next_states, rewards, terminated):
         """A gradient step for each of K mini-batches, stacked: every argument has a leading axis of K."""
@@ -361,9 +354,8 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
             run.memory.store(*transition)
         run.states = next_states  # where an episode ended, already the next episode's first observation
         run.env_steps += config.num_envs
-        # Learn once per train_every env steps: whenever env_steps reached or passed a multiple of it (the
-        # defaults, 8 envs and train_every 16: at env steps 16, 32, 48, ...).
-        if len(run.memory) >= config.learning_starts and run.env_steps % config.train_every < config.num_envs:
+        # Learn once per train_every env steps (a multiple of num_envs: 16 = every second step of the 8 envs).
+        if len(run.memory) >= config.learning_starts and run.env_steps % config.train_every == 0:
             run.loss, run.mean_q = run.agent.learn(run.memory.sample(config.batch_size, config.steps_per_execution))
         finished = terminated | truncated  # either way the episode is over
         # Episodes past config.episodes in this last step are dropped (3 to go and 5 ending: keep the first 3).
@@ -412,7 +404,7 @@ class Settings(Config):
 ARTICLE = Settings(
     episodes=1000, total_steps=1_000_000, num_envs=1, hidden_units=(16, 16, 16, 16), learning_rate=0.01,
     gamma=0.95, double_dqn=False, memory_size=10_000, batch_size=16, learning_starts=160, train_every=1,
-    steps_per_execution=1, target_sync_every=1, target_tau=1.0, loss="mse", max_grad_norm=math.inf,
+    steps_per_execution=1, target_tau=1.0, loss="mse", max_grad_norm=math.inf,
     epsilon_schedule="episode", epsilon_start=0.4, epsilon_decay=0.95, epsilon_end=0.1, solved_learning_rate=0.01,
     solved_target_tau=1.0, checkpoint_every=10,
 )  # fmt: skip
@@ -422,7 +414,7 @@ PRESETS = {"default": Settings(), "article": ARTICLE}
 def check_settings(config: Settings) -> None:
     """Raise ValueError, with one sentence, for a setting that cannot work."""
     positive = ("episodes total_steps num_envs memory_size batch_size train_every steps_per_execution "
-                "target_sync_every epsilon_decay_steps eval_every eval_episodes confirm_episodes "
+                "epsilon_decay_steps eval_every eval_episodes confirm_episodes "
                 "checkpoint_every")  # fmt: skip
     for name in positive.split():
         if getattr(config, name) <= 0:
@@ -446,9 +438,9 @@ def check_settings(config: Settings) -> None:
     if config.learning_starts > config.memory_size:
         raise ValueError(f"learning_starts ({config.learning_starts}) cannot exceed memory_size "
                          f"({config.memory_size}): raise --memory-size or lower --learning-starts.")  # fmt: skip
-    if config.train_every < config.num_envs:
-        raise ValueError(f"train_every ({config.train_every}) must be at least num_envs ({config.num_envs}): "
-                         f"raise --train-every to {config.num_envs} or more too.")  # fmt: skip
+    if config.train_every % config.num_envs:
+        raise ValueError(f"train_every ({config.train_every}) must be a multiple of num_envs ({config.num_envs}), "
+                         "as all envs step together: change --train-every too.")  # fmt: skip
     if config.loss not in ("huber", "mse"):
         raise ValueError(f"loss must be 'huber' or 'mse', got {config.loss!r}.")
     if config.epsilon_schedule not in ("linear", "episode"):
@@ -993,6 +985,9 @@ def load_state(checkpoint: Path) -> tuple[dict[str, np.ndarray], dict]:
 def resume_config(checkpoint: str | os.PathLike) -> Settings:
     """The settings a checkpoint was trained with."""
     saved = load_state(Path(checkpoint))[1]["config"]
+    if saved.pop("target_sync_every", 1) != 1:  # older states' field: 1 is every gradient step, as now
+        raise ValueError(f"{state_path(Path(checkpoint))} updates its target network every few steps, "
+                         "which this script no longer does.")  # fmt: skip
     try:
         return Settings(**{**saved, "hidden_units": tuple(saved["hidden_units"])})
     except TypeError:
@@ -1009,6 +1004,9 @@ def restore(run: Run, log: RunLog, checkpoint: Path) -> str | None:
     if record.get("model_digest", digest) != digest:
         raise ValueError(f"cannot resume from {checkpoint}: it and {state_path(checkpoint).name} are from different "
                          "saves (one was cut short); resume from another checkpoint.")  # fmt: skip
+    if record["env_steps"] % run.config.num_envs:  # train_every counts in steps of all envs together
+        raise ValueError(f"cannot resume from {checkpoint} with --num-envs {run.config.num_envs}: its "
+                         f"{record['env_steps']} env steps are not a multiple of it.")  # fmt: skip
     try:
         agent.q_network.set_weights(saved_network.get_weights())
         agent.target_network.set_weights([arrays[f"target_{i}"] for i in range(len(agent.target_network.weights))])

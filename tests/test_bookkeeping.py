@@ -199,10 +199,6 @@ def test_best_keras_is_saved_after_its_steps_periodic_checkpoint(tmp_path):
     assert log.best_episode in again.checkpoints
 
 
-def test_target_sync_every_says_it_counts_gradient_steps():
-    assert "Gradient steps (not env steps)" in dqn.field_docs(dqn.Settings)["target_sync_every"]
-
-
 # 8. A signal during the run's set-up or its saves still ends with a checkpoint, the CSV and the plot.
 def test_a_signal_during_set_up_still_saves_a_resumable_checkpoint(tmp_path, monkeypatch):
     make_run = dqn.new_run

@@ -17,7 +17,7 @@ def test_the_article_preset_is_the_tutorials_table():
     assert (a.gamma, a.memory_size, a.batch_size, a.learning_starts) == (0.95, 10_000, 16, 160)
     assert a.hidden_units == (16, 16, 16, 16) and a.loss == "mse" and a.learning_rate == 0.01
     assert (a.num_envs, a.train_every, a.steps_per_execution) == (1, 1, 1)  # a step after every env step
-    assert (a.target_sync_every, a.target_tau) == (1, 1.0)  # no separate target network
+    assert a.target_tau == 1.0  # no separate target network: a copy after every step
     assert math.isinf(a.max_grad_norm)
     dqn.check_settings(a)
 

@@ -110,8 +110,8 @@ def test_a_mistyped_flag_value_gets_the_error_and_one_hint_not_the_usage():
 
 
 def test_a_refusal_that_another_flag_would_fix_names_that_flag(capsys):
-    err = one_line_error(["train", "--num-envs", "32"], capsys)
-    assert "train_every (16) must be at least num_envs (32)" in err and "--train-every" in err
+    err = one_line_error(["train", "--num-envs", "12"], capsys)
+    assert "train_every (16) must be a multiple of num_envs (12)" in err and "--train-every" in err
 
 
 def test_play_human_without_a_display_is_refused_in_one_line():

@@ -38,18 +38,18 @@ def test_a_full_memory_evicts_the_oldest_transition_first():
 
 
 def test_a_batch_has_one_stacked_array_per_field_with_fixed_dtypes():
-    batch = filled(100, 50).sample(16)
-    assert batch.states.shape == batch.next_states.shape == (16, 4)
-    assert batch.actions.shape == batch.rewards.shape == batch.terminated.shape == (16,)
+    batch = filled(100, 50).sample(16)  # one mini-batch, still with the leading axis of num_batches
+    assert batch.states.shape == batch.next_states.shape == (1, 16, 4)
+    assert batch.actions.shape == batch.rewards.shape == batch.terminated.shape == (1, 16)
     assert batch.states.dtype == batch.next_states.dtype == np.float32
     assert batch.rewards.dtype == batch.terminated.dtype == np.float32
     assert batch.actions.dtype == np.int32
 
 
 def test_each_sampled_row_keeps_the_fields_of_one_transition_together():
-    batch = filled(100, 50).sample(32)
+    batch = filled(100, 50).sample(32, num_batches=2)
     i = batch.rewards.astype(int)
-    np.testing.assert_array_equal(batch.states, np.repeat(i[:, None], 4, axis=1))
+    np.testing.assert_array_equal(batch.states, np.repeat(i[..., None], 4, axis=-1))
     np.testing.assert_array_equal(batch.next_states, batch.states + 0.5)
     np.testing.assert_array_equal(batch.actions, i % 2)
     np.testing.assert_array_equal(batch.terminated, (i % 3 == 0).astype(np.float32))

@@ -2,6 +2,7 @@
 
 import csv
 import dataclasses
+import json
 import os
 import signal
 
@@ -121,6 +122,7 @@ def test_an_env_whose_state_cannot_be_read_resumes_with_its_episodes_restarted(t
         (["--hidden-units", "32"], "its saved state does not fit this run"),
         (["--env", "Acrobot-v1"], "maps (4,) to (2,), but Acrobot-v1 needs (6,) to (3,)"),
         ("edit", "is not a resume state written by this script"),
+        (["--num-envs", "48", "--train-every", "48"], "800 env steps are not a multiple of it"),
     ],
 )
 def test_a_state_that_does_not_fit_is_refused_in_one_line_and_nothing_is_lost(tmp_path, capsys, change, expected):
@@ -151,3 +153,24 @@ def test_a_run_resumed_with_another_number_of_envs_restarts_its_episodes_and_kee
     assert "they restart" in capsys.readouterr().out
     later = int(np.load(dqn.state_path(resumed.last_checkpoint))["optimizer_0"])
     assert later - iterations == (2400 - 1600) // 8 * 4  # a call of 4 gradient steps every 8 env steps, as before
+
+
+def test_a_state_from_before_target_sync_every_went_resumes_if_it_updated_every_step(tmp_path):
+    config = dataclasses.replace(DEFAULT, total_steps=400)
+    log = dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False)
+    state = dqn.state_path(log.last_checkpoint)
+
+    def saved_with(every: int) -> None:  # the record as older versions wrote it, with the removed field
+        with np.load(state, allow_pickle=False) as arrays:
+            contents = {name: arrays[name] for name in arrays.files}
+        record = json.loads(str(contents["record"]))
+        record["config"]["target_sync_every"] = every
+        contents["record"] = np.array(json.dumps(record))
+        with open(state, "wb") as file:
+            np.savez(file, **contents)
+
+    saved_with(1)
+    assert dqn.resume_config(log.last_checkpoint) == log.config
+    saved_with(50)
+    with pytest.raises(ValueError, match="updates its target network every few steps"):
+        dqn.resume_config(log.last_checkpoint)

@@ -58,7 +58,7 @@ def repeat(batch: Batch, times: int) -> Batch:
 
 
 def test_the_update_lowers_the_td_loss_on_a_fixed_batch():
-    agent = make_agent(target_sync_every=10_000, steps_per_execution=5)
+    agent = make_agent(target_tau=0.0, steps_per_execution=5)  # tau 0: a frozen target
     batch = fixed_batch()
     before = float(agent.td_loss(batch))
     for _ in range(4):
@@ -80,28 +80,21 @@ def weights_equal(a, b) -> bool:
 
 
 def test_a_soft_update_moves_the_target_a_tau_sized_step_towards_the_online_network():
-    agent = make_agent(target_sync_every=1, target_tau=0.25, steps_per_execution=1)
+    agent = make_agent(target_tau=0.25, steps_per_execution=1)
     before = [w.copy() for w in agent.target_network.get_weights()]
     agent.learn(repeat(fixed_batch(), 1))
     for old, online, new in zip(before, agent.q_network.get_weights(), agent.target_network.get_weights()):
         np.testing.assert_allclose(new, 0.25 * online + 0.75 * old, rtol=1e-5, atol=1e-7)
 
 
-def test_the_target_network_changes_only_on_sync():
-    agent = make_agent(target_sync_every=5, target_tau=1.0, steps_per_execution=1)
-    initial_target = [w.copy() for w in agent.target_network.get_weights()]
-    for _ in range(4):  # gradient steps 1-4: no sync yet
-        agent.learn(repeat(fixed_batch(), 1))
-    assert all(np.array_equal(w, v) for w, v in zip(agent.target_network.get_weights(), initial_target))
-    assert not weights_equal(agent.q_network, agent.target_network)
-    agent.learn(repeat(fixed_batch(), 1))  # step 5: hard copy
+def test_a_tau_of_one_copies_the_online_network_after_every_gradient_step():
+    agent = make_agent(target_tau=1.0, steps_per_execution=3)
+    agent.learn(repeat(fixed_batch(), 3))
     assert weights_equal(agent.q_network, agent.target_network)
-    agent.learn(repeat(fixed_batch(), 1))  # step 6: the online network moves on alone
-    assert not weights_equal(agent.q_network, agent.target_network)
 
 
 def test_no_gradient_flows_into_the_target_network():
-    agent = make_agent(target_sync_every=10_000, steps_per_execution=2)
+    agent = make_agent(target_tau=0.0, steps_per_execution=2)  # tau 0: only a gradient could move it
     before = [w.copy() for w in agent.target_network.get_weights()]
     agent.learn(repeat(fixed_batch(), 2))
     assert all(np.array_equal(w, v) for w, v in zip(agent.target_network.get_weights(), before))
