@@ -5,8 +5,8 @@
     python dqn_cartpole.py play models/cartpole_dqn.keras
     python dqn_cartpole.py play --random              # the random agent, for comparison
 
-Read Part 1 after the notebook: the algorithm, in the article's order, runnable on its own as
-`train(new_run(Config()))`. Part 2 is reference: evaluation, checkpoints, resume, the log and plot,
+Read Part 1 after the notebook: the algorithm, in the notebook's order, runnable on its own as
+`train(new_run(Config()))`; "New here" marks the pieces the notebook did not show. Part 2 is reference: evaluation, checkpoints, resume, the log and plot,
 play and the command line. The plumbing block below the imports is reference too.
 """
 
@@ -84,6 +84,7 @@ def compiled(function):
 
 # Configuration: every hyperparameter, described by the string under it, and each also a flag (--target-tau for
 # target_tau); notebook §10 sets them beside the article's.
+# New here: not shown in the notebook.
 @dataclasses.dataclass
 class Config:
     env_id: str = "CartPole-v1"
@@ -130,6 +131,23 @@ class Config:
     """Env steps the linear schedule takes from epsilon_start to epsilon_end."""
     epsilon_decay: float = 0.95
     """Factor applied to epsilon after every episode by the 'episode' schedule."""
+
+
+# The Q-network (notebook §3): a state in, one Q-value per action out, so a single forward pass scores
+# every action (the architecture of the Atari DQN paper).
+def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128)) -> keras.Model:
+    """An MLP from an observation to a linear Q-value for each action (hidden_units=(): Q linear in the state)."""
+    inputs = keras.Input(shape=(obs_dim,), name="state")
+    x = inputs
+    for i, units in enumerate(hidden_units):
+        x = layers.Dense(units, activation="relu", name=f"hidden_{i}")(x)
+    return keras.Model(inputs, layers.Dense(n_actions, name="q_values")(x), name="q_network")
+
+
+def greedy_policy(q_network: keras.Model):
+    """A function from a batch of states to argmax_a Q(s, a) for each, one compiled call per batch."""
+    greedy = compiled(lambda states: tf.argmax(q_network(states), axis=-1, output_type=tf.int32))
+    return lambda states: greedy(states).numpy()
 
 
 # The environments (notebook §4): num_envs copies stepped side by side by Gymnasium's vector API.
@@ -199,23 +217,6 @@ class ReplayMemory:
         )
 
 
-# The Q-network (notebook §3): a state in, one Q-value per action out, so a single forward pass scores
-# every action (the architecture of the Atari DQN paper).
-def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128)) -> keras.Model:
-    """An MLP from an observation to a linear Q-value for each action (hidden_units=(): Q linear in the state)."""
-    inputs = keras.Input(shape=(obs_dim,), name="state")
-    x = inputs
-    for i, units in enumerate(hidden_units):
-        x = layers.Dense(units, activation="relu", name=f"hidden_{i}")(x)
-    return keras.Model(inputs, layers.Dense(n_actions, name="q_values")(x), name="q_network")
-
-
-def greedy_policy(q_network: keras.Model):
-    """A function from a batch of states to argmax_a Q(s, a) for each, one compiled call per batch."""
-    greedy = compiled(lambda states: tf.argmax(q_network(states), axis=-1, output_type=tf.int32))
-    return lambda states: greedy(states).numpy()
-
-
 # The TD target (notebook §6): regress Q(s, a) towards r + gamma * Q_target(s', a'), a' the best next action.
 def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=None):
     """r + gamma * Q_target(s', a'), the bootstrap term dropped only where s' is terminal (a time limit is not).
@@ -232,15 +233,16 @@ def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=N
 class DQN:
     """The online Q-network, its target network, the optimiser and the compiled update."""
 
+    # New here: not shown in the notebook.
     def __init__(self, obs_dim: int, n_actions: int, config: Config):
         self.config, self.n_actions = config, n_actions
         self.q_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network.set_weights(self.q_network.get_weights())
-        self.tau = tf.Variable(config.target_tau, trainable=False)  # a variable: can change mid-run, no recompiling
+        self.tau = tf.Variable(config.target_tau, trainable=False)  # read at each call: can change without recompiling
         clip = None if math.isinf(config.max_grad_norm) else config.max_grad_norm
         self.optimizer = keras.optimizers.Adam(config.learning_rate, global_clipnorm=clip)
-        self.optimizer.build(self.q_network.trainable_variables)  # Adam's own variables, made before compiling
+        self.optimizer.build(self.q_network.trainable_variables)  # Adam's averages, made now: not inside compiled code
         self.loss_fn = keras.losses.Huber() if config.loss == "huber" else keras.losses.MeanSquaredError()
         self._learn = compiled(self._gradient_steps)  # the update, compiled
         self.greedy_actions = greedy_policy(self.q_network)  # argmax_a Q(s, a) for a batch of states
@@ -251,7 +253,7 @@ class DQN:
         next_q_online = self.q_network(batch.next_states) if self.config.double_dqn else None
         targets = td_targets(batch.rewards, batch.terminated, next_q, self.config.gamma, next_q_online)
         targets = tf.stop_gradient(targets)  # a fixed label, as in supervised learning: no gradient flows into it
-        # Row i's Q-value of the action it took, q[i, actions[i]], is the one regressed: the article got the
+        # Row i's Q-value of the action it took, q[i, actions[i]], is the one regressed: the article got
         # nearly the same by overwriting that entry of predict's output with the target and fitting them all.
         q_taken = tf.gather(self.q_network(batch.states), batch.actions, batch_dims=1)
         return self.loss_fn(targets, q_taken)
@@ -269,17 +271,19 @@ class DQN:
         for target, online in zip(self.target_network.weights, self.q_network.weights):
             target.assign(self.tau * online + (1.0 - self.tau) * target)
 
+    # New here: not shown in the notebook.
     def _gradient_steps(self, states, actions, next_states, rewards, terminated):
         """A gradient step for each of K mini-batches, stacked: every argument has a leading axis of K."""
         steps, total_loss = tf.shape(rewards)[0], tf.constant(0.0)
-        for k in tf.range(steps):  # a loop inside the compiled graph, not K calls from Python
+        for k in tf.range(steps):  # over a tensor, so compiled as one loop in the graph (not K copies of the step)
             total_loss += self.gradient_step(Batch(states[k], actions[k], next_states[k], rewards[k], terminated[k]))
         mean_q = tf.reduce_mean(tf.reduce_max(self.q_network(states[-1]), axis=-1))
         return total_loss / tf.cast(steps, tf.float32), mean_q
 
+    # New here: not shown in the notebook.
     def learn(self, stacked: Batch) -> tuple[float, float]:
         """One compiled call: a gradient step per mini-batch. Returns the mean TD loss and the last one's mean max Q."""
-        loss, mean_q = self._learn(*stacked)
+        loss, mean_q = self._learn(*stacked)  # Batch's five fields: the five arguments above
         return float(loss), float(mean_q)
 
 
@@ -302,6 +306,7 @@ def select_actions(agent: DQN, states: np.ndarray, epsilon: float, rng: np.rando
 
 
 # The training loop (notebook §9).
+# New here: not shown in the notebook.
 @dataclasses.dataclass
 class Run:
     """Everything the next training step depends on: saving it all is what lets a run resume exactly."""
@@ -318,6 +323,7 @@ class Run:
     mean_q: float = math.nan
 
 
+# New here: not shown in the notebook.
 def new_run(config: Config) -> Run:
     """Envs, agent, memory and random streams of a fresh run: independent streams from one seed."""
     # spawn(4): four child seeds whose random streams do not overlap; generate_state(n): n integers from one.

@@ -99,24 +99,30 @@ def test_settings_appear_only_after_section_10_introduces_them():
     assert not [i for i, cell in enumerate(cells[:section_10]) if "Settings" in cell.source or "preset" in cell.source]
 
 
-def part_1_pieces_not_shown(shown: str) -> set[str]:
-    """Part 1's classes and functions (of a class shown in part: its methods) whose first line was never shown."""
+def part_1_pieces() -> list[tuple[str, bool, ast.AST]]:
+    """Part 1's classes and functions, and the methods of its classes: (name, is a class with methods, node)."""
     script = SCRIPT.read_text()
     lines = script.splitlines()
     first, last = (next(i for i, line in enumerate(lines) if line.startswith(m)) for m in ("# Part 1", "# Part 2"))
-    shown_lines = {line.strip() for line in shown.splitlines()}
-    missing = set()
+    pieces = []
     for node in ast.parse(script).body:
-        if not isinstance(node, ast.ClassDef | ast.FunctionDef) or not first < node.lineno <= last:
-            continue
+        if isinstance(node, ast.ClassDef | ast.FunctionDef) and first < node.lineno <= last:
+            methods = [m for m in node.body if isinstance(m, ast.FunctionDef)] if isinstance(node, ast.ClassDef) else []
+            pieces.append((node.name, bool(methods), node))
+            pieces += [(f"{node.name}.{m.name}", False, m) for m in methods]
+    return pieces
+
+
+def part_1_pieces_not_shown(shown: str) -> set[str]:
+    """Part 1's pieces (of a class shown in part: its methods) whose first line was never shown."""
+    lines = SCRIPT.read_text().splitlines()
+    shown_lines = {line.strip() for line in shown.splitlines()}
+    missing, shown_names = set(), set()
+    for name, has_methods, node in part_1_pieces():
         if lines[node.lineno - 1].strip() in shown_lines:
-            continue
-        methods = [m for m in node.body if isinstance(m, ast.FunctionDef)] if isinstance(node, ast.ClassDef) else []
-        if not methods:
-            missing.add(node.name)
-        for method in methods:
-            if lines[method.lineno - 1].strip() not in shown_lines:
-                missing.add(f"{node.name}.{method.name}")
+            shown_names.add(name)
+        elif not has_methods and name.split(".")[0] not in shown_names:
+            missing.add(name)
     return missing
 
 
@@ -128,3 +134,15 @@ def test_the_notebook_names_what_part_1_holds_that_it_did_not_show():
     listed = pointer.split("New to you there:")[1].split("The plumbing")[0]
     named = set(listed.split("`")[1::2])
     assert named == part_1_pieces_not_shown("\n".join(displayed_sources(outputs)))
+
+
+def test_part_1_marks_new_here_exactly_the_pieces_the_notebook_did_not_show():
+    """A reader of Part 1 after the notebook reads the marked pieces and skims the rest."""
+    lines = SCRIPT.read_text().splitlines()
+    marked = set()
+    for name, _, node in part_1_pieces():
+        start = min([d.lineno for d in node.decorator_list] + [node.lineno])  # the first decorator or the def
+        if lines[start - 2].strip() == "# New here: not shown in the notebook.":
+            marked.add(name)
+    shown = "\n".join(displayed_sources(outputs_of(nbformat.read(NOTEBOOK, as_version=4))))
+    assert marked == part_1_pieces_not_shown(shown) and len(marked) >= 3
