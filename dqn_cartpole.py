@@ -6,8 +6,9 @@
     python dqn_cartpole.py play --random              # the random agent, for comparison
 
 Read Part 1 after the notebook: the algorithm, in the notebook's order, runnable on its own as
-`train(new_run(Config()))`; "New here" marks the pieces the notebook did not show. Part 2 is reference: evaluation, checkpoints, resume, the log and plot,
-play and the command line. The plumbing block below the imports is reference too.
+`train(new_run(Config()))`; "New here" marks the pieces the notebook did not show. Part 2 is
+reference: evaluation, checkpoints, resume, the log and plot, play and the command line. The
+plumbing block below the imports is reference too.
 """
 
 from __future__ import annotations
@@ -206,7 +207,8 @@ class ReplayMemory:
         if batch_size > len(self):
             raise ValueError(f"cannot sample {batch_size} transitions from a memory holding {len(self)}.")
         picks = np.concatenate([self.rng.choice(len(self), batch_size, replace=False) for _ in range(num_batches)])
-        states, actions, next_states, rewards, terminated = zip(*(self.transitions[i] for i in picks))  # by field
+        picked = (self.transitions[i] for i in picks)
+        states, actions, next_states, rewards, terminated = zip(*picked)  # five tuples, one per field
         shape = (num_batches, batch_size)  # and a last axis of 4 for the states: -1 below
         return Batch(
             states=np.array(states).reshape(*shape, -1),
@@ -363,13 +365,12 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
         # Learn once per train_every env steps (a multiple of num_envs: 16 = every second step of the 8 envs).
         if len(run.memory) >= config.learning_starts and run.env_steps % config.train_every == 0:
             run.loss, run.mean_q = run.agent.learn(run.memory.sample(config.batch_size, config.steps_per_execution))
-        finished = terminated | truncated  # either way the episode is over
-        # Episodes past config.episodes in this last step are dropped (3 to go and 5 ending: keep the first 3).
-        finished &= np.cumsum(finished) <= config.episodes - run.episodes
-        if finished.any():
-            run.episodes += int(finished.sum())
+        # The envs whose episode ended, either way; none past config.episodes (3 to go and 5 ended: the first 3).
+        ended = np.flatnonzero(terminated | truncated)[: config.episodes - run.episodes]
+        if len(ended):
+            run.episodes += len(ended)
             stats = info["episode"]  # from RecordEpisodeStatistics: each episode's return "r" and length "l"
-            bookkeeping.episodes_finished(run, stats["r"][finished], stats["l"][finished], epsilon)
+            bookkeeping.episodes_finished(run, stats["r"][ended], stats["l"][ended], epsilon)
     return bookkeeping
 
 
