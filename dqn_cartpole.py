@@ -241,10 +241,10 @@ class DQN:
         self.q_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network.set_weights(self.q_network.get_weights())
-        self.tau = tf.Variable(config.target_tau, trainable=False)  # read at each call: can change without recompiling
+        self.tau = tf.Variable(config.target_tau, trainable=False)  # not a float: a run may lower it, no recompiling
         clip = None if math.isinf(config.max_grad_norm) else config.max_grad_norm
         self.optimizer = keras.optimizers.Adam(config.learning_rate, global_clipnorm=clip)
-        self.optimizer.build(self.q_network.trainable_variables)  # Adam's averages, made now: not inside compiled code
+        self.optimizer.build(self.q_network.trainable_variables)  # Adam's averages now: compiled code can't create them
         self.loss_fn = keras.losses.Huber() if config.loss == "huber" else keras.losses.MeanSquaredError()
         self._learn = compiled(self._gradient_steps)  # the update, compiled
         self.greedy_actions = greedy_policy(self.q_network)  # argmax_a Q(s, a) for a batch of states
@@ -273,7 +273,6 @@ class DQN:
         for target, online in zip(self.target_network.weights, self.q_network.weights):
             target.assign(self.tau * online + (1.0 - self.tau) * target)
 
-    # New here: not shown in the notebook.
     def _gradient_steps(self, states, actions, next_states, rewards, terminated):
         """A gradient step for each of K mini-batches, stacked: every argument has a leading axis of K."""
         steps, total_loss = tf.shape(rewards)[0], tf.constant(0.0)
@@ -282,7 +281,6 @@ class DQN:
         mean_q = tf.reduce_mean(tf.reduce_max(self.q_network(states[-1]), axis=-1))
         return total_loss / tf.cast(steps, tf.float32), mean_q
 
-    # New here: not shown in the notebook.
     def learn(self, stacked: Batch) -> tuple[float, float]:
         """One compiled call: a gradient step per mini-batch. Returns the mean TD loss and the last one's mean max Q."""
         loss, mean_q = self._learn(*stacked)  # Batch's five fields: the five arguments above
