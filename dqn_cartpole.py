@@ -1,12 +1,12 @@
 """Deep Q-learning (DQN) on Gymnasium's CartPole-v1 with TensorFlow/Keras, in one file.
 
     python dqn_cartpole.py train                      # train, checkpoint, plot (seconds)
-    python dqn_cartpole.py train --preset article     # the tutorial's own hyperparameters
+    python dqn_cartpole.py train --preset article     # the article's own hyperparameters
     python dqn_cartpole.py play models/cartpole_dqn.keras
     python dqn_cartpole.py play --random              # the random agent, for comparison
 
 Read Part 1 after the notebook: the algorithm, in the notebook's order, runnable on its own as
-`train(new_run(Config()))`; "New here" marks the pieces the notebook did not show. Part 2 is
+`train(new_run(Config()))`; "New here" marks what the notebook did not show. Part 2 is
 reference: evaluation, checkpoints, resume, the log and plot, play and the command line. The
 plumbing block below the imports is reference too.
 """
@@ -84,7 +84,7 @@ def compiled(function):
 
 
 # Configuration: every hyperparameter, described by the string under it, and each also a flag (--target-tau for
-# target_tau); notebook §10 sets them beside the article's.
+# target_tau); the notebook's optional §10 sets them beside the article's.
 # New here: not shown in the notebook.
 @dataclasses.dataclass
 class Config:
@@ -121,7 +121,7 @@ class Config:
     loss: str = "huber"
     """TD loss: 'huber' or 'mse'."""
     max_grad_norm: float = 1.0
-    """Rescale the gradients together so that their global norm is at most this ('inf': never)."""
+    """Rescale the gradients together so that their global norm is at most this (inf: never)."""
     epsilon_schedule: str = "linear"
     """'linear': epsilon_start to epsilon_end over env steps; 'episode': x epsilon_decay per episode."""
     epsilon_start: float = 1.0
@@ -235,16 +235,15 @@ def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=N
 class DQN:
     """The online Q-network, its target network, the optimiser and the compiled update."""
 
-    # New here: not shown in the notebook.
     def __init__(self, obs_dim: int, n_actions: int, config: Config):
         self.config, self.n_actions = config, n_actions
         self.q_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network.set_weights(self.q_network.get_weights())
-        self.tau = tf.Variable(config.target_tau, trainable=False)  # not a float: a run may lower it, no recompiling
+        self.tau = tf.Variable(config.target_tau, trainable=False)  # a variable: can be changed after compiling
         clip = None if math.isinf(config.max_grad_norm) else config.max_grad_norm
         self.optimizer = keras.optimizers.Adam(config.learning_rate, global_clipnorm=clip)
-        self.optimizer.build(self.q_network.trainable_variables)  # Adam's averages now: compiled code can't create them
+        self.optimizer.build(self.q_network.trainable_variables)  # Adam's per-weight state, made before compiling
         self.loss_fn = keras.losses.Huber() if config.loss == "huber" else keras.losses.MeanSquaredError()
         self._learn = compiled(self._gradient_steps)  # the update, compiled
         self.greedy_actions = greedy_policy(self.q_network)  # argmax_a Q(s, a) for a batch of states
@@ -276,7 +275,7 @@ class DQN:
     def _gradient_steps(self, states, actions, next_states, rewards, terminated):
         """A gradient step for each of K mini-batches, stacked: every argument has a leading axis of K."""
         steps, total_loss = tf.shape(rewards)[0], tf.constant(0.0)
-        for k in tf.range(steps):  # over a tensor, so compiled as one loop in the graph (not K copies of the step)
+        for k in tf.range(steps):  # compiled as one loop in the graph: read it as a Python for
             total_loss += self.gradient_step(Batch(states[k], actions[k], next_states[k], rewards[k], terminated[k]))
         mean_q = tf.reduce_mean(tf.reduce_max(self.q_network(states[-1]), axis=-1))
         return total_loss / tf.cast(steps, tf.float32), mean_q
@@ -306,7 +305,6 @@ def select_actions(agent: DQN, states: np.ndarray, epsilon: float, rng: np.rando
 
 
 # The training loop (notebook §9).
-# New here: not shown in the notebook.
 @dataclasses.dataclass
 class Run:
     """Everything the next training step depends on: saving it all is what lets a run resume exactly."""
@@ -323,7 +321,6 @@ class Run:
     mean_q: float = math.nan
 
 
-# New here: not shown in the notebook.
 def new_run(config: Config) -> Run:
     """Envs, agent, memory and random streams of a fresh run: independent streams from one seed."""
     # spawn(4): four child seeds whose random streams do not overlap; generate_state(n): n integers from one.
@@ -379,7 +376,7 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
 #   tqdm, TensorBoard, Ctrl-C) and train_and_save; saving and exact resume (save_checkpoint,
 #   restore); the log and plot; play and GIF; the command line (main).
 # --------------------------------------------------------------------------------------
-# Settings of a run, and the tutorial's preset
+# Settings of a run, and the article's preset
 # --------------------------------------------------------------------------------------
 @dataclasses.dataclass
 class Settings(Config):
@@ -401,7 +398,7 @@ class Settings(Config):
     """Save models/episode_NNNN.keras each time the episode count passes a multiple of this."""
 
 
-# The tutorial's settings, every one written out: 1000 episodes, one environment, four Dense(16)
+# The article's settings, every one written out: 1000 episodes, one environment, four Dense(16)
 # layers, MSE, Adam at 0.01, gamma 0.95, a memory of 10,000 sampled 16 at a time from 160 on, a
 # gradient step after every env step, epsilon 0.4 x0.95 per episode down to 0.1, and no target
 # network (a hard copy after every step is the same as regressing on the network itself). Ours stop
@@ -1225,7 +1222,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     t.add_argument("--preset", choices=sorted(PRESETS), default="default",
-                   help="starting hyperparameters: ours (default) or the tutorial's (article)")  # fmt: skip
+                   help="starting hyperparameters: ours (default) or the article's (article)")  # fmt: skip
     t.add_argument("--models-dir", help="where checkpoints go (default: models, or the folder of --resume)")
     t.add_argument("--plots-dir", default="plots", help="where the plot and CSV log go (default: plots)")
     t.add_argument("--overwrite", action="store_true", help="replace an earlier run's files in those folders")

@@ -145,4 +145,4 @@ def test_part_1_marks_new_here_exactly_the_pieces_the_notebook_did_not_show():
         if lines[start - 2].strip() == "# New here: not shown in the notebook.":
             marked.add(name)
     shown = "\n".join(displayed_sources(outputs_of(nbformat.read(NOTEBOOK, as_version=4))))
-    assert marked == part_1_pieces_not_shown(shown) and len(marked) >= 3
+    assert marked == part_1_pieces_not_shown(shown) and len(part_1_pieces()) > 10
