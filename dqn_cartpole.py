@@ -111,11 +111,11 @@ class Config:
     batch_size: int = 128
     """Transitions per gradient step."""
     learning_starts: int = 1000
-    """Transitions to collect before the first gradient step (the article's memory length before training)."""
+    """Transitions to collect before the first gradient step (the article's: 160)."""
     train_every: int = 16
     """Environment steps between two calls of the compiled update (a multiple of num_envs)."""
     steps_per_execution: int = 8
-    """Gradient steps in each compiled call (the Keras name): 8 every 16 env steps is one per 2 env steps."""
+    """Gradient steps in each compiled call (named as in Keras): 8 every 16 env steps is one per 2 env steps."""
     target_tau: float = 0.02
     """After each gradient step, target = tau * online + (1 - tau) * target: 1.0 copies the online network."""
     loss: str = "huber"
@@ -243,7 +243,8 @@ class DQN:
         self.tau = tf.Variable(config.target_tau, trainable=False)  # a variable: can be changed after compiling
         clip = None if math.isinf(config.max_grad_norm) else config.max_grad_norm
         self.optimizer = keras.optimizers.Adam(config.learning_rate, global_clipnorm=clip)
-        self.optimizer.build(self.q_network.trainable_variables)  # Adam's per-weight state, made before compiling
+        # Adam keeps two running averages per weight: build makes them now, as compiled code may not.
+        self.optimizer.build(self.q_network.trainable_variables)
         self.loss_fn = keras.losses.Huber() if config.loss == "huber" else keras.losses.MeanSquaredError()
         self._learn = compiled(self._gradient_steps)  # the update, compiled
         self.greedy_actions = greedy_policy(self.q_network)  # argmax_a Q(s, a) for a batch of states
