@@ -93,7 +93,7 @@ class Config:
     seed: int = 0
     """One seed from which every random stream of the run is derived."""
     episodes: int = 1000
-    """Stop after this many training episodes (exactly: episodes that end past it in the last step are dropped)."""
+    """Stop after exactly this many training episodes (of several ending in the last step, the extra are dropped)."""
     total_steps: int = 100_000
     """Stop after this many environment steps over all parallel environments (rounded up to a multiple of num_envs)."""
     num_envs: int = 8
@@ -103,13 +103,13 @@ class Config:
     learning_rate: float = 1e-3
     """Adam's learning rate (the article's: 0.01)."""
     gamma: float = 0.99
-    """Discount factor of future rewards."""
+    """Discount factor of future rewards (the article's: 0.95)."""
     double_dqn: bool = True
     """Double DQN: the online network picks the next action, the target network scores it."""
     memory_size: int = 10_000
     """Replay memory capacity; once full, each new transition evicts the oldest."""
     batch_size: int = 128
-    """Transitions per gradient step."""
+    """Transitions per gradient step (the article's: 16)."""
     learning_starts: int = 1000
     """Transitions to collect before the first gradient step (the article's: 160)."""
     train_every: int = 16
@@ -125,9 +125,9 @@ class Config:
     epsilon_schedule: str = "linear"
     """'linear': epsilon_start to epsilon_end over env steps; 'episode': x epsilon_decay per episode."""
     epsilon_start: float = 1.0
-    """Exploration rate at the start of training."""
+    """Exploration rate at the start of training (the article's: 0.4)."""
     epsilon_end: float = 0.05
-    """Lowest exploration rate."""
+    """Lowest exploration rate (the article's: 0.1)."""
     epsilon_decay_steps: int = 3000
     """Env steps the linear schedule takes from epsilon_start to epsilon_end."""
     epsilon_decay: float = 0.95
@@ -219,7 +219,7 @@ class ReplayMemory:
         )
 
 
-# The TD target (notebook §6): regress Q(s, a) towards r + gamma * Q_target(s', a'), a' the best next action.
+# The TD target (notebook §6): regress Q(s, a) towards r + gamma * Q_target(s', a'), a' the next action.
 def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=None):
     """r + gamma * Q_target(s', a'), the bootstrap term dropped only where s' is terminal (a time limit is not).
 

@@ -1,5 +1,6 @@
 import dataclasses
 import math
+import re
 import subprocess
 import sys
 
@@ -20,6 +21,15 @@ def test_the_article_preset_is_the_tutorials_table():
     assert a.target_tau == 1.0  # no separate target network: a copy after every step
     assert math.isinf(a.max_grad_norm)
     dqn.check_settings(a)
+
+
+def test_each_article_value_a_config_docstring_names_is_the_presets():
+    named = {}
+    for name, doc in dqn.field_docs(dqn.Config).items():
+        if match := re.search(r"\(the article's: ([0-9.,]+)\)", doc):
+            named[name] = float(match.group(1).replace(",", ""))
+    assert len(named) >= 4
+    assert named == {name: getattr(dqn.ARTICLE, name) for name in named}
 
 
 def test_the_article_epsilon_decays_per_episode_to_its_floor():
