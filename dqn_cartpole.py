@@ -56,6 +56,9 @@ with contextlib.suppress(RuntimeError):  # fixed already where TensorFlow ran an
     tf.config.threading.set_inter_op_parallelism_threads(1)  # and a run repeats bit for bit
 
 CONCRETE_FUNCTIONS = True  # the one speed trick below; tests/benchmark.py prints what it saves
+# Ctrl-C or SIGTERM landing while the main thread runs oneDNN's matrix kernels can corrupt the heap (glibc then
+# aborts: "corrupted size vs. prev_size"). A compiled call holds them until it returns; Python's handler runs then.
+HELD_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
 def compiled(function):
@@ -74,7 +77,11 @@ def compiled(function):
             traced = tf.function(function, input_signature=specs, jit_compile=True)
             signature = specs, (traced.get_concrete_function() if CONCRETE_FUNCTIONS else traced)
         specs, run = signature
-        return run(*(tf.constant(a, spec.dtype) for a, spec in zip(arrays, specs)))
+        held = signal.pthread_sigmask(signal.SIG_BLOCK, HELD_SIGNALS)
+        try:
+            return run(*(tf.constant(a, spec.dtype) for a, spec in zip(arrays, specs)))
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, held)
 
     return call
 

@@ -155,6 +155,43 @@ def test_a_signal_saves_everything_and_exits_with_its_code(tmp_path, sig, code):
     assert "Traceback" not in stderr
 
 
+UPDATES_UNDER_SIGNALS = """
+import signal, time
+import numpy as np
+import dqn_cartpole as dqn
+
+received, done = [], []
+signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
+signal.signal(signal.SIGTERM, lambda signum, frame: done.append(signum))
+agent, rng = dqn.DQN(4, 2, dqn.Config()), np.random.default_rng(0)
+states = rng.normal(size=(8, 128, 4)).astype(np.float32)
+batch = dqn.Batch(states, rng.integers(2, size=(8, 128)).astype(np.int32), states, np.ones((8, 128), np.float32),
+                  np.zeros((8, 128), np.float32))
+agent.learn(batch)  # compiled before the signals start
+print("ready", flush=True)
+deadline = time.time() + 60
+while not done and time.time() < deadline:
+    agent.learn(batch)
+print(len(received), flush=True)
+"""
+
+
+def test_ctrl_c_in_the_middle_of_compiled_updates_never_corrupts_the_process():
+    """250 SIGINTs, 5 ms apart, into a loop of compiled updates: before they were held, most runs aborted."""
+    process = subprocess.Popen([sys.executable, "-c", UPDATES_UNDER_SIGNALS], cwd=ROOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)  # fmt: skip
+    assert process.stdout.readline().strip() == "ready"
+    sent = 0
+    while process.poll() is None and sent < 250:
+        process.send_signal(signal.SIGINT)
+        sent += 1
+        time.sleep(0.005)
+    process.send_signal(signal.SIGTERM)  # done: it prints how many SIGINTs its handler saw
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 0, stderr  # was -6, SIGABRT: "corrupted size vs. prev_size while consolidating"
+    assert sent == 250 and 0 < int(stdout) <= sent  # held signals that arrive together count once
+
+
 def test_resume_continues_counters_epsilon_and_log(tmp_path):
     process, models, plots = start_training(tmp_path)
     process.send_signal(signal.SIGINT)
