@@ -56,9 +56,10 @@ with contextlib.suppress(RuntimeError):  # fixed already where TensorFlow ran an
     tf.config.threading.set_inter_op_parallelism_threads(1)  # and a run repeats bit for bit
 
 CONCRETE_FUNCTIONS = True  # the one speed trick below; tests/benchmark.py prints what it saves
-# Ctrl-C or SIGTERM landing while the main thread runs oneDNN's matrix kernels can corrupt the heap (glibc then
-# aborts: "corrupted size vs. prev_size"). A compiled call holds them until it returns; Python's handler runs then.
-HELD_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+# The signals that stop a run (Ctrl-C and SIGTERM; RunLog.stopping_on_signals handles them). One landing while the
+# main thread runs oneDNN's matrix kernels can corrupt the heap (glibc then aborts: "corrupted size vs. prev_size"),
+# so a compiled call holds them until it returns; Python's handler runs then.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def compiled(function):
@@ -77,7 +78,7 @@ def compiled(function):
             traced = tf.function(function, input_signature=specs, jit_compile=True)
             signature = specs, (traced.get_concrete_function() if CONCRETE_FUNCTIONS else traced)
         specs, run = signature
-        held = signal.pthread_sigmask(signal.SIG_BLOCK, HELD_SIGNALS)
+        held = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
         try:
             return run(*(tf.constant(a, spec.dtype) for a, spec in zip(arrays, specs)))
         finally:
@@ -792,7 +793,7 @@ class RunLog(Bookkeeping):
         def handler(signum, frame):
             self.signal, self.stop = self.signal or signum, True
 
-        previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
         try:
             yield
         finally:
