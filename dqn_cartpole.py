@@ -130,7 +130,7 @@ def flat_call(concrete):
 
 
 # Configuration: every hyperparameter, described by the string under it, and each also a flag (--target-tau for
-# target_tau); the notebook's optional §10 sets them beside the article's.
+# target_tau); the notebook's §14 sets them beside the article's.
 # New here: not shown in the notebook.
 @dataclasses.dataclass
 class Config:
@@ -197,12 +197,12 @@ def greedy_policy(q_network: keras.Model):
     return lambda states: greedy(states).numpy()
 
 
-# The environments (notebook §4): num_envs copies stepped side by side by Gymnasium's vector API.
-def make_envs(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
-    """Vectorised envs with same-step autoreset, recording each episode's return and length."""
+# The environments (notebook §4, in full §10): num_envs copies stepped side by side by Gymnasium's vector API.
+def make_envs(env_id: str, num_envs: int, max_steps: int | None = None) -> gym.vector.VectorEnv:
+    """Vectorised envs with same-step autoreset, recording each episode's return and length; max_steps: a time limit."""
     # Same-step autoreset: the step that ends an episode returns the next one's first observation and puts the
     # last in info["final_obs"]. (The default, next-step autoreset, would join two episodes in one transition.)
-    envs = gym.make_vec(env_id, num_envs, vectorization_mode="sync",
+    envs = gym.make_vec(env_id, num_envs, vectorization_mode="sync", max_episode_steps=max_steps,
                         vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})  # fmt: skip
     return gym.wrappers.vector.RecordEpisodeStatistics(envs)
 
@@ -277,7 +277,7 @@ def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=N
     return rewards + gamma * next_values * (1.0 - terminated)
 
 
-# The update (notebook §7): the loss, a gradient step, the target network's update, and K steps per call.
+# The update (notebook §7): the loss, a gradient step, the target network's update; K steps per call (§11).
 class DQN:
     """The online Q-network, its target network, the optimiser and the compiled update."""
 
@@ -351,7 +351,7 @@ def select_actions(agent: DQN, states: np.ndarray, epsilon: float, rng: np.rando
     return np.where(explore, random_actions, agent.greedy_actions(states))
 
 
-# The training loop (notebook §9).
+# The training loop (notebook §9; its seeds and its stop: §12).
 @dataclasses.dataclass
 class Run:
     """Everything the next training step depends on: saving it all is what lets a run resume exactly."""

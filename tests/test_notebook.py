@@ -62,8 +62,10 @@ def test_the_notebook_runs_top_to_bottom(monkeypatch, tmp_path):
     assert not [o for o in outputs if o.output_type == "error"]
     assert not ["".join(o.text) for o in outputs if o.output_type == "stream" and o.name == "stderr"]
     images = [o for o in outputs if "image/png" in o.get("data", {}) or "image/gif" in o.get("data", {})]
-    # epsilon schedules, experiments 1-4 (3 is plot_rewards' figure, 4 has Double DQN beside plain), two animations
-    assert len(images) == 7
+    # epsilon schedules, sitting 1's solving run, experiments 1-4 (3 is plot_rewards' figure, 4 has Double DQN
+    # beside plain), two animations
+    assert len(images) == 8
+    assert os.path.isfile(tmp_path / "plots" / "notebook" / "sitting1_1" / "rewards.png")
     assert os.path.isfile(tmp_path / "plots" / "notebook" / "default_1" / "rewards.png")
     # the loop is shown in pieces: every piece of source on screen is short, and there are many
     sources = displayed_sources(outputs)
@@ -99,11 +101,22 @@ def test_the_committed_outputs_show_the_script_as_it_is_now():
     assert not stale, f"re-execute the notebook: these lines changed since its outputs were saved: {stale[:3]}"
 
 
-def test_settings_appear_only_after_section_10_introduces_them():
-    """Sections 1-9 teach the algorithm with Config; Settings (evaluation, stopping, presets) comes in section 10."""
+def test_settings_appear_only_once_section_9_introduces_the_evaluation():
+    """Sections 1-8 teach the algorithm with Config; Settings (evaluation, stopping) comes with §9's whole run."""
     cells = nbformat.read(NOTEBOOK, as_version=4).cells
-    section_10 = next(i for i, cell in enumerate(cells) if cell.cell_type == "markdown" and "## 10." in cell.source)
-    assert not [i for i, cell in enumerate(cells[:section_10]) if "Settings" in cell.source or "preset" in cell.source]
+    first = next(i for i, cell in enumerate(cells) if "Settings" in cell.source or "preset" in cell.source)
+    introduced = next(i for i, cell in enumerate(cells) if cell.cell_type == "markdown" and "*screen*" in cell.source)
+    assert "## 9." in "".join(cell.source for cell in cells[:introduced]) and first == introduced
+    assert "preset" not in "".join(cell.source for cell in cells[: introduced + 2])  # the article's preset: §14
+
+
+def test_sitting_1_ends_before_the_engineering_begins():
+    """The core path (§1-§9) ends at a marked point; autoreset in full, compiling and seeding come after it."""
+    cells = nbformat.read(NOTEBOOK, as_version=4).cells
+    end = next(i for i, cell in enumerate(cells) if "**End of sitting 1.**" in cell.source)
+    core = "".join(cell.source for cell in cells[:end])
+    assert "## 9." in core and "## 10." not in core
+    assert "SeedSequence" not in core and "tf.range" not in core and "optimizer.build" not in core
 
 
 def part_1_pieces() -> list[tuple[str, bool, ast.AST]]:
