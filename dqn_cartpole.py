@@ -93,7 +93,7 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 def compiled(function):
     """`function` compiled by XLA, called with NumPy arrays: in Part 1, read `compiled(f)` as `f`, only faster.
 
-    A call into TensorFlow costs most of a millisecond, more than a gradient step of this network: XLA fuses
+    A call into TensorFlow costs about a millisecond, more than a gradient step of this network: XLA fuses
     the small layers into a few kernels, and a concrete function skips tf.function's argument matching.
     The first call fixes each argument's dtype and number of axes (the axes' sizes may vary) and compiles.
     """
@@ -442,7 +442,7 @@ class Settings(Config):
     solved_target_tau: float = 0.005
     """With --no-early-stop: target_tau from the first passed check on."""
     checkpoint_every: int = 25
-    """Save models/episode_NNNN.keras each time the episode count passes a multiple of this."""
+    """Save models/RUN/episode_NNNN.keras each time the episode count passes a multiple of this."""
 
 
 # The article's settings, every one written out: 1000 episodes, one environment, four Dense(16)
