@@ -499,6 +499,9 @@ def check_settings(config: Settings) -> None:
     make_single_env(config.env_id).close()  # an env this DQN cannot drive is refused here
 
 
+BOX2D_INSTALL = "pip install box2d==2.3.10"  # the wheel Gymnasium 1.4's box2d extra pins, for Python 3.11-3.13
+
+
 def make_single_env(env_id: str, render_mode: str | None = None, max_steps: int | None = None) -> gym.Env:
     """One Gymnasium env for evaluation and play, refusing any that this DQN cannot drive."""
     if render_mode == "rgb_array":
@@ -507,6 +510,10 @@ def make_single_env(env_id: str, render_mode: str | None = None, max_steps: int 
         os.environ.setdefault("SDL_FRAMEBUFFER_ACCELERATION", "0")
     try:
         env = gym.make(env_id, render_mode=render_mode, max_episode_steps=max_steps)
+    except gym.error.DependencyNotInstalled as error:  # Box2D, for LunarLander: optional, not in requirements.txt
+        if "box2d" in str(gym.spec(env_id).entry_point):
+            raise ValueError(f"{env_id} needs Box2D, which the tutorial does not install: {BOX2D_INSTALL}") from None
+        raise ValueError(f"{env_id} needs a package that is not installed ({error}).") from None
     except gym.error.Error as error:
         raise ValueError(f"unknown environment id {env_id!r} ({error}).") from None
     obs_space, action_space = env.observation_space, env.action_space
