@@ -1074,13 +1074,23 @@ def file_digest(path: Path) -> str | None:
         return None
 
 
-def saved_env_steps(checkpoint: Path) -> int:
-    """The env step a checkpoint was saved at, or -1 without a readable state."""
+def saved_record(checkpoint: Path) -> dict:
+    """The JSON record of the state beside a checkpoint (its settings, counters, ...), or {} without a readable one."""
     try:
         with np.load(state_path(checkpoint), allow_pickle=False) as state:
-            return int(json.loads(str(state["record"]))["env_steps"])
+            return dict(json.loads(str(state["record"])))
     except Exception:
-        return -1
+        return {}
+
+
+def saved_env_steps(checkpoint: Path) -> int:
+    """The env step a checkpoint was saved at, or -1 without a readable state."""
+    return int(saved_record(checkpoint).get("env_steps", -1))
+
+
+def trained_env_id(checkpoint: Path) -> str | None:
+    """The env a checkpoint was trained on, from its state; None without one (a model file alone)."""
+    return saved_record(checkpoint).get("config", {}).get("env_id")
 
 
 def env_snapshot(run: Run) -> tuple[list[dict], np.ndarray] | None:
@@ -1299,13 +1309,15 @@ def has_display() -> bool:
     return not sys.platform.startswith("linux") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def play(checkpoint: str | None, env_id: str = "CartPole-v1", episodes: int = 10, seed: int = PLAY_SEED,
+def play(checkpoint: str | None, env_id: str | None = None, episodes: int = 10, seed: int = PLAY_SEED,
          max_steps: int | None = None, gif: str | None = None, human: bool = False,
          echo=print) -> list[float]:  # fmt: skip
     """Replay a checkpoint (or the random agent with checkpoint=None) with its greedy policy.
 
-    Headless by default; `human` shows the episodes one after another in a window, in real time.
+    Headless by default; `human` shows the episodes one after another in a window, in real time. Without
+    `env_id`, the env the checkpoint was trained on (read from its state), else CartPole-v1.
     """
+    env_id = env_id or (checkpoint and trained_env_id(Path(checkpoint))) or "CartPole-v1"
     if human and gif:
         raise ValueError("give --human or --gif, not both.")
     if human and not has_display():
@@ -1420,7 +1432,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = commands.add_parser("play", help="replay a checkpoint with its greedy policy (headless, or --human)")
     p.add_argument("checkpoint", nargs="?", help="a .keras file, e.g. models/cartpole_dqn.keras")
     p.add_argument("--random", action="store_true", help="play the random agent instead")
-    p.add_argument("--env", default="CartPole-v1", help="environment id (default: CartPole-v1)")
+    p.add_argument("--env", help="environment id (default: the one the checkpoint was trained on, else CartPole-v1)")
     p.add_argument("--episodes", type=int, default=10, help="episodes to play (default: 10)")
     p.add_argument("--seed", type=int, default=PLAY_SEED,
                    help="seed of the first episode (default: the start of a block no training run uses)")  # fmt: skip
