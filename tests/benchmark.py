@@ -19,6 +19,12 @@ not collect it, and it takes about 15 minutes. What it runs, in order:
    running best and the longest run of evaluations below 475 (Chan et al., ICLR 2020);
 5. plots/seeds.png: greedy evaluations against env steps for every seed, the default beside
    --preset article.
+
+With --envs, it runs only the README's "Beyond CartPole" table instead: the default train on each env
+given, nothing changed but --env (and --train-flags), over --seeds: env steps and seconds to the passed
+check, and best.keras over 100 unseen episodes, as in 4.
+
+    taskset -c 0 python tests/benchmark.py --envs Acrobot-v1 LunarLander-v3 --seeds 0 1 2
 """
 
 import argparse
@@ -31,6 +37,7 @@ import os
 import pstats
 import random
 import re
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -51,6 +58,7 @@ from dqn_cartpole import keras, layers  # noqa: E402
 OLD_COMMIT = "bb9b2db"  # the last commit before Double DQN and the tuned defaults
 RUN = "CartPole-v1_1"  # the run folder a train makes first in fresh folders (m/RUN and p/RUN)
 SOLVED = re.compile(r"solved: .* at episode (\d+), env step (\d+), ([\d.]+) s of training")
+DONE = re.compile(r"done: .*; best greedy evaluation (\S+) at episode")
 
 
 def tutorial_loop(steps: int) -> float:
@@ -129,6 +137,51 @@ def run_command(args: list[str], cwd: Path, script: Path | None = None, plain_ca
     if result.returncode != 0:
         raise SystemExit(f"training failed: {' '.join(args)}\n{result.stderr[-2000:]}")
     return {"stdout": result.stdout, "seconds": seconds}
+
+
+def solved_figures(result: dict, run: str) -> dict | None:
+    """A train's env steps and seconds of training to its passed check, and its best.keras played on 100 unseen
+    episodes (play's seeds, which no training run, screen or check uses); None where no check passed."""
+    match = SOLVED.search(result["stdout"])
+    if match is None:
+        return None
+    best = result["dir"] / "m" / run / "best.keras"
+    held = float(np.mean(dqn.play(str(best), episodes=100, echo=lambda x: None)))
+    return {"step": int(match.group(2)), "training": float(match.group(3)), "held": held}
+
+
+def spread(rows: list[dict], key: str, fmt: str) -> str:
+    """The median of rows' KEY, and its range: '13,364 (11,056-17,440)'."""
+    values = [r[key] for r in rows]
+    return f"{format(median(values), fmt)} ({format(min(values), fmt)}-{format(max(values), fmt)})"
+
+
+def other_envs(env_ids: list[str], seeds: list[int], train_flags: list[str], tmp: Path) -> None:
+    """Beyond CartPole: the default train on other envs, over seeds, as a new user runs it; the README's table."""
+    print(f"\n`{' '.join(['train --env ENV --seed S', *train_flags])}` as a user runs it, in a fresh folder:")
+    print("| env | seed | env steps to the passed check | s of training | s, whole command | best.keras, 100 unseen "
+          "episodes |")  # fmt: skip
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    for env_id in env_ids:
+        solved = []
+        for seed in seeds:
+            out = tmp / f"{env_id}_{seed}"
+            out.mkdir()
+            args = ["--env", env_id, "--seed", str(seed), *train_flags, "--models-dir", "m", "--plots-dir", "p"]
+            result = run_command(args, out) | {"dir": out}
+            figures = solved_figures(result, f"{env_id}_1")
+            if figures is None:
+                best = DONE.search(result["stdout"])
+                print(f"| {env_id} | {seed} | not solved: best greedy evaluation {best and best.group(1)} | | "
+                      f"{result['seconds']:.1f} | |")  # fmt: skip
+                continue
+            solved.append(figures | {"whole": result["seconds"]})
+            r = solved[-1]
+            print(f"| {env_id} | {seed} | {r['step']:,} | {r['training']:.1f} | {r['whole']:.1f} | {r['held']:.1f} |")
+        if solved:
+            print(f"| {env_id} | median (range) of {len(solved)} solved | {spread(solved, 'step', ',.0f')} | "
+                  f"{spread(solved, 'training', '.1f')} | {spread(solved, 'whole', '.1f')} | "
+                  f"{spread(solved, 'held', '.1f')} |")  # fmt: skip
 
 
 def read_log(path: Path) -> list[dict]:
@@ -237,8 +290,14 @@ def main() -> None:
     parser.add_argument("--stay-steps", type=int, default=30_000)
     parser.add_argument("--article-steps", type=int, default=20_000, help="budget of the article preset's runs")
     parser.add_argument("--tutorial-steps", type=int, default=60)
+    parser.add_argument("--envs", nargs="+", metavar="ENV", help="only the Beyond CartPole table, for these envs")
+    parser.add_argument("--train-flags", default="", help="with --envs: more train flags, e.g. '--total-steps 200000'")
     args = parser.parse_args()
     print(f"CPUs this process may use: {sorted(os.sched_getaffinity(0))}; TensorFlow threads: intra 1, inter 1")
+    if args.envs:
+        with tempfile.TemporaryDirectory() as tmp:
+            other_envs(args.envs, args.seeds, shlex.split(args.train_flags), Path(tmp))
+        return
 
     sample_us, step_us, compile_s = sampling_and_update()
     c = dqn.Config()
@@ -300,14 +359,11 @@ def main() -> None:
                 out = tmp / f"new{seed}"
                 out.mkdir()
                 solve = run_command(["--seed", str(seed), "--models-dir", "m", "--plots-dir", "p"], out) | {"dir": out}
-            match = SOLVED.search(solve["stdout"])
-            if match is None:
+            figures = solved_figures(solve, RUN)
+            if figures is None:
                 results.append({"seed": seed})
                 continue
-            step, training = int(match.group(2)), float(match.group(3))
-            held = float(
-                np.mean(dqn.play(str(solve["dir"] / "m" / RUN / "best.keras"), episodes=100, echo=lambda x: None))
-            )
+            step = figures["step"]
             out = tmp / f"stay{seed}"
             out.mkdir()
             run_command(["--seed", str(seed), "--no-early-stop", "--total-steps", str(step + args.stay_steps),
@@ -315,8 +371,8 @@ def main() -> None:
             stay_rows[seed] = read_log(out / "p" / RUN / "training_log.csv")
             later = [r for s, r in evaluations(stay_rows[seed]) if s > step]
             share, fall, longest = staying_solved(later)
-            results.append({"seed": seed, "step": step, "whole": solve["seconds"], "training": training, "held": held,
-                            "share": share, "count": len(later), "fall": fall, "longest": longest})  # fmt: skip
+            results.append({"seed": seed, **figures, "whole": solve["seconds"], "share": share, "count": len(later),
+                            "fall": fall, "longest": longest})  # fmt: skip
 
         print(f"\n| seed | env steps to the passed check | s, whole command | s of training | best.keras, 100 unseen "
               f"episodes | later evaluations >= 475 (next {args.stay_steps:,} steps) | deepest fall | longest run "
@@ -330,14 +386,10 @@ def main() -> None:
                   f"{r['share']:.0%} of {r['count']} | {r['fall']:.0f} | {r['longest']} |")  # fmt: skip
         solved = [r for r in results if "step" in r]
         if solved:
-
-            def spread(key, fmt):
-                values = [r[key] for r in solved]
-                return f"{format(median(values), fmt)} ({format(min(values), fmt)}-{format(max(values), fmt)})"
-
-            print(f"| median (range) | {spread('step', ',.0f')} | {spread('whole', '.1f')} | "
-                  f"{spread('training', '.1f')} | {spread('held', '.1f')} | {spread('share', '.0%')} | "
-                  f"{spread('fall', '.0f')} | {spread('longest', '.0f')} |")  # fmt: skip
+            print(f"| median (range) | {spread(solved, 'step', ',.0f')} | {spread(solved, 'whole', '.1f')} | "
+                  f"{spread(solved, 'training', '.1f')} | {spread(solved, 'held', '.1f')} | "
+                  f"{spread(solved, 'share', '.0%')} | {spread(solved, 'fall', '.0f')} | "
+                  f"{spread(solved, 'longest', '.0f')} |")  # fmt: skip
         staying = sum(r["share"] >= 0.9 for r in solved)
         print(f"solved {len(solved)} of {len(results)} seeds; staying solved (>= 90% of later evaluations) on "
               f"{staying}; the defaults were chosen on seeds 0-9 (tests/sweep.py prints the frontier of the settings "
