@@ -151,9 +151,10 @@ def solved_figures(result: dict, run: str) -> dict | None:
 
 
 def spread(rows: list[dict], key: str, fmt: str) -> str:
-    """The median of rows' KEY, and its range: '13,364 (11,056-17,440)'."""
+    """The median of rows' KEY, and its range: '13,364 (11,056-17,440)', '-91.0 (-91.5 to -89.8)'."""
     values = [r[key] for r in rows]
-    return f"{format(median(values), fmt)} ({format(min(values), fmt)}-{format(max(values), fmt)})"
+    dash = " to " if min(values) < 0 else "-"
+    return f"{format(median(values), fmt)} ({format(min(values), fmt)}{dash}{format(max(values), fmt)})"
 
 
 def other_envs(env_ids: list[str], seeds: list[int], train_flags: list[str], tmp: Path) -> None:
