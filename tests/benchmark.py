@@ -24,7 +24,10 @@ With --envs, it runs only the README's "Beyond CartPole" table instead: the defa
 given, nothing changed but --env (and --train-flags), over --seeds: env steps and seconds to the passed
 check, and best.keras over 100 unseen episodes, as in 4.
 
-    taskset -c 0 python tests/benchmark.py --envs Acrobot-v1 LunarLander-v3 --seeds 0 1 2
+    taskset -c 0 python tests/benchmark.py --envs Acrobot-v1 LunarLander-v3 --seeds 0 1 2 \
+        --train-flags "--total-steps 200000"
+
+(LunarLander's seed 0 passes its check past the default budget of 100,000 env steps; a budget only ends a run.)
 """
 
 import argparse
