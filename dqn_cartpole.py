@@ -265,7 +265,7 @@ class ReplayMemory:
         )
 
 
-# The TD target (notebook §6): regress Q(s, a) towards r + gamma * Q_target(s', a'), a' the next action.
+# The TD target (notebook §6): regress Q(s, a) towards r + gamma * Q_target(s', a'), a' a network's best next action.
 def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=None):
     """r + gamma * Q_target(s', a'), the bootstrap term dropped only where s' is terminal (a time limit is not).
 
