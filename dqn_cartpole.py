@@ -7,8 +7,8 @@
 
 Read Part 1 after the notebook: the algorithm, in the notebook's order, runnable on its own as
 `train(new_run(Config()))`; "New here" marks what the notebook did not show. Part 2 is
-reference: evaluation, checkpoints, resume, the log and plot, play and the command line. The
-plumbing block below the imports is reference too.
+reference: evaluation, a run's folders, checkpoints and resume, the log and plot, play and the
+command line. The plumbing block below the imports is reference too.
 """
 
 from __future__ import annotations
@@ -18,19 +18,19 @@ import ast
 import contextlib
 import csv
 import dataclasses
-import hashlib
+import importlib.metadata
 import importlib.util
 import inspect
+import itertools
 import json
 import math
 import os
 import re
 import shlex
 import signal
+import subprocess
 import sys
 import time
-import uuid
-import zipfile
 from collections import deque
 from pathlib import Path
 from typing import NamedTuple
@@ -40,89 +40,37 @@ import numpy as np
 from tqdm.auto import tqdm  # the notebook widget in Jupyter, a text bar in a shell
 
 # ======================================================================================
-# Plumbing, not the algorithm: loading TensorFlow quietly, and compiling. Part 1 uses `compiled`.
-# TensorFlow prints C++ notes to stderr as it loads, whatever TF_CPP_MIN_LOG_LEVEL says: stderr goes to /dev/null.
-os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-_stderr, _devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
-os.dup2(_devnull, 2)
-try:
-    import keras
-    import tensorflow as tf
-    from keras import layers
-finally:
-    os.dup2(_stderr, 2)
-    for _fd in (_stderr, _devnull):
-        os.close(_fd)
-with contextlib.suppress(RuntimeError):  # fixed already where TensorFlow ran an op before this import
-    tf.config.threading.set_intra_op_parallelism_threads(1)  # one thread per pool: the network is tiny,
-    tf.config.threading.set_inter_op_parallelism_threads(1)  # and a run repeats bit for bit
+# Plumbing, not the algorithm: `compiled`, which Part 1 uses. TensorFlow is loaded by load_tensorflow (Part 2's end):
+tf = keras = layers = None  # on import, or by the command line once its flags are read (--help needs none of it)
 
 
-def keep_compiled_code(folder: str | None) -> Path | None:
-    """Keep XLA's compiled code on disk, so that only a machine's first run compiles (2-3 s of each command).
-
-    TensorFlow's own persistent cache: an entry is written whole or not at all, and loaded only for the same
-    compiled graph, so a run from it repeats bit for bit. DQN_XLA_CACHE=DIR puts it elsewhere, =off keeps nothing.
-    Read when XLA first compiles, so it is set here, before any compiled call. Returns the folder, or None.
-    """
-    flags = os.environ.get("TF_XLA_FLAGS", "")
-    if folder in ("off", "") or "tf_xla_persistent_cache_directory" in flags:
-        return None
-    cache_home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    path = Path(folder) if folder else cache_home / "dqn_cartpole" / f"xla-tensorflow-{tf.__version__}"
-    try:  # a folder that cannot be written would fail the first compiled call: compile every run instead
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / f".write-test-{os.getpid()}"
-        probe.touch()
-        probe.unlink()
-    except OSError:
-        return None
-    os.environ["TF_XLA_FLAGS"] = f"{flags} --tf_xla_persistent_cache_directory={path}".strip()
-    return path
-
-
-XLA_CACHE = keep_compiled_code(os.environ.get("DQN_XLA_CACHE"))
-
-CONCRETE_FUNCTIONS = True  # compiled's trick: a concrete function, called flat; tests/benchmark.py prints what it saves
-# The signals that stop a run (Ctrl-C and SIGTERM; RunLog.stopping_on_signals handles them). One landing while the
-# main thread runs oneDNN's matrix kernels can corrupt the heap (glibc then aborts: "corrupted size vs. prev_size"),
-# so a compiled call holds them until it returns; Python's handler runs then.
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+# A signal that lands while oneDNN's JIT matrix kernels run can corrupt the heap (uxlfoundation/oneDNN#4845; glibc
+# then aborts): a compiled call holds Ctrl-C and SIGTERM until it returns. Windows has no signal masks, and no need.
+HOLD, STOP_SIGNALS = getattr(signal, "pthread_sigmask", None), (signal.SIGINT, signal.SIGTERM)
 
 
 def compiled(function):
     """`function` compiled by XLA, called with NumPy arrays: in Part 1, read `compiled(f)` as `f`, only faster.
 
-    A call into TensorFlow costs about a millisecond, more than a gradient step of this network: XLA fuses
-    the small layers into a few kernels, and a concrete function skips tf.function's argument matching.
-    The first call fixes each argument's dtype and number of axes (the axes' sizes may vary) and compiles.
-    """
-    signature = None
+    A call into TensorFlow costs about a millisecond, more than a gradient step of this network: XLA fuses the
+    small layers into a few kernels, and a concrete function skips tf.function's matching of its arguments.
+    The first call fixes each argument's dtype and number of axes (the axes' sizes may vary) and compiles."""
+    specs, concrete = None, None
 
     def call(*arrays):
-        nonlocal signature
-        if signature is None:
+        nonlocal specs, concrete
+        if concrete is None:
             specs = [tf.TensorSpec([None] * np.ndim(a), np.asarray(a).dtype) for a in arrays]
-            traced = tf.function(function, input_signature=specs, jit_compile=True)
-            signature = specs, (flat_call(traced.get_concrete_function()) if CONCRETE_FUNCTIONS else traced)
-        specs, run = signature
+            concrete = tf.function(function, input_signature=specs, jit_compile=True).get_concrete_function()
         tensors = [tf.constant(a, spec.dtype) for a, spec in zip(arrays, specs)]
-        held = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        held = HOLD and HOLD(signal.SIG_BLOCK, STOP_SIGNALS)
         try:
-            return run(*tensors)
+            return concrete(*tensors)
         finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, held)
+            if HOLD:
+                HOLD(signal.SIG_SETMASK, held)
 
     return call
-
-
-def flat_call(concrete):
-    """Call a concrete function with its tensors as they are: its public call first binds them to the traced
-    signature again, about 100 us of Python per call (a third of a greedy call). `_call_flat` is TensorFlow's own
-    entry point behind that call (private, unchanged since TensorFlow 2.2); where it is missing, the public call."""
-    if not hasattr(concrete, "_call_flat"):
-        return concrete
-    return lambda *tensors: concrete._call_flat(list(tensors), concrete.captured_inputs)
 
 
 # ======================================================================================
@@ -417,14 +365,9 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
 
 
 # ======================================================================================
-# Part 2: around the algorithm, in this order:
-#   settings and presets (Settings, ARTICLE, check_settings); evaluation (make_single_env, env_seeds,
-#   run_episodes); the bookkeeping (RunLog: CSV rows, screen and check, best.keras, checkpoints,
-#   tqdm, TensorBoard, Ctrl-C) and train_and_save; saving and exact resume (save_checkpoint,
-#   restore); the log and plot; play and GIF; the command line (main).
-# --------------------------------------------------------------------------------------
-# Settings of a run, and the article's preset
-# --------------------------------------------------------------------------------------
+# Part 2: around the algorithm, one place for each thing a user does: the settings; evaluation and the decision
+# after it; a run's folders; the bookkeeping; saving and resuming; the log and plot; play; the command line.
+# ---- Settings of a run, and the article's preset --------------------------------------
 @dataclasses.dataclass
 class Settings(Config):
     """The algorithm's Config plus how a run is evaluated, stopped and checkpointed."""
@@ -458,408 +401,328 @@ ARTICLE = Settings(
     solved_target_tau=1.0, checkpoint_every=10,
 )  # fmt: skip
 PRESETS = {"default": Settings(), "article": ARTICLE}
+RULES = [  # (fields, the test each must pass, what the test asks)
+    ("episodes total_steps num_envs memory_size batch_size train_every steps_per_execution epsilon_decay_steps "
+     "eval_every eval_episodes confirm_episodes checkpoint_every", lambda v: v > 0, "a positive whole number"),
+    ("seed", lambda v: v >= 0, "a whole number of at least 0"),
+    ("epsilon_start epsilon_end epsilon_decay", lambda v: 0 <= v <= 1, "in [0, 1]"),
+    ("gamma", lambda v: 0 <= v < 1, "in [0, 1)"),
+    ("target_tau solved_target_tau", lambda v: 0 < v <= 1, "in (0, 1]"),
+    ("learning_rate solved_learning_rate", lambda v: 0 < v < math.inf, "positive and finite"),
+    ("max_grad_norm", lambda v: v > 0, "positive (inf: no clipping)"),
+    ("hidden_units", lambda v: all(units > 0 for units in v), "positive widths (none at all: a linear Q)"),
+    ("loss", lambda v: v in ("huber", "mse"), "'huber' or 'mse'"),
+    ("epsilon_schedule", lambda v: v in ("linear", "episode"), "'linear' or 'episode'"),
+]  # fmt: skip
 
 
 def check_settings(config: Settings) -> None:
-    """Raise ValueError, with one sentence, for a setting that cannot work."""
-    positive = ("episodes total_steps num_envs memory_size batch_size train_every steps_per_execution "
-                "epsilon_decay_steps eval_every eval_episodes confirm_episodes "
-                "checkpoint_every")  # fmt: skip
-    for name in positive.split():
-        if getattr(config, name) <= 0:
-            raise ValueError(f"{name} must be a positive whole number, got {getattr(config, name)}.")
-    if config.seed < 0:
-        raise ValueError(f"seed must be a whole number of at least 0, got {config.seed}: change --seed.")
-    if any(units <= 0 for units in config.hidden_units):
-        raise ValueError(f"hidden_units must be positive widths (or none, for a linear Q), got {config.hidden_units}.")
-    for name in ("epsilon_start", "epsilon_end", "epsilon_decay"):
-        if not 0.0 <= getattr(config, name) <= 1.0:
-            raise ValueError(f"{name} must lie in [0, 1], got {getattr(config, name)}.")
-    if not 0.0 <= config.gamma < 1.0:
-        raise ValueError(f"gamma must lie in [0, 1), got {config.gamma}.")
-    for name in ("target_tau", "solved_target_tau"):
-        if not 0.0 < getattr(config, name) <= 1.0:
-            raise ValueError(f"{name} must lie in (0, 1], got {getattr(config, name)}.")
-    for name in ("learning_rate", "solved_learning_rate", "max_grad_norm"):
-        if not getattr(config, name) > 0:
-            raise ValueError(f"{name} must be positive, got {getattr(config, name)}.")
+    """Raise ValueError, with one sentence that names the flag to change, for settings that cannot work."""
+    for fields, test, wanted in RULES:
+        for name in fields.split():
+            if not test(getattr(config, name)):
+                raise ValueError(f"--{name.replace('_', '-')} must be {wanted}, got {getattr(config, name)!r}.")
     if config.batch_size > min(config.memory_size, config.learning_starts):
-        raise ValueError(f"batch_size ({config.batch_size}) cannot exceed memory_size or learning_starts: "
-                         "lower --batch-size or raise --learning-starts.")  # fmt: skip
+        raise ValueError("--batch-size cannot exceed --memory-size or --learning-starts: lower it or raise them.")
     if config.learning_starts > config.memory_size:
-        raise ValueError(f"learning_starts ({config.learning_starts}) cannot exceed memory_size "
-                         f"({config.memory_size}): raise --memory-size or lower --learning-starts.")  # fmt: skip
+        raise ValueError("--learning-starts cannot exceed --memory-size: lower the first or raise the second.")
     if config.train_every % config.num_envs:
-        raise ValueError(f"train_every ({config.train_every}) must be a multiple of num_envs ({config.num_envs}), "
-                         "as all envs step together: change --train-every too.")  # fmt: skip
-    if config.loss not in ("huber", "mse"):
-        raise ValueError(f"loss must be 'huber' or 'mse', got {config.loss!r}.")
-    if config.epsilon_schedule not in ("linear", "episode"):
-        raise ValueError(f"epsilon_schedule must be 'linear' or 'episode', got {config.epsilon_schedule!r}.")
+        raise ValueError("--train-every must be a multiple of --num-envs, as all envs step together.")
     make_single_env(config.env_id).close()  # an env this DQN cannot drive is refused here
 
 
-BOX2D_INSTALL = "pip install box2d==2.3.10"  # the wheel Gymnasium 1.4's box2d extra pins, for Python 3.11-3.13
-
-
 def make_single_env(env_id: str, render_mode: str | None = None, max_steps: int | None = None) -> gym.Env:
-    """One Gymnasium env for evaluation and play, refusing any that this DQN cannot drive."""
-    if render_mode == "rgb_array":
-        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # draw off-screen: no display needed
-    if render_mode == "human":  # a window without OpenGL: Mesa's OpenGL brings an LLVM that crashes into TensorFlow's
-        os.environ.setdefault("SDL_FRAMEBUFFER_ACCELERATION", "0")
+    """One Gymnasium env, refusing any that this DQN cannot drive (its observation must be a 1-D Box)."""
     try:
         env = gym.make(env_id, render_mode=render_mode, max_episode_steps=max_steps)
     except gym.error.DependencyNotInstalled as error:  # Box2D, for LunarLander: optional, not in requirements.txt
-        if "box2d" in str(gym.spec(env_id).entry_point):
+        if "box2d" in str(gym.spec(env_id).entry_point):  # the wheel Gymnasium 1.4 pins, for Python 3.11-3.13:
             raise ValueError(f"{env_id} needs Box2D, which the tutorial does not install: {BOX2D_INSTALL}") from None
         raise ValueError(f"{env_id} needs a package that is not installed ({error}).") from None
     except gym.error.Error as error:
         raise ValueError(f"unknown environment id {env_id!r} ({error}).") from None
-    obs_space, action_space = env.observation_space, env.action_space
-    if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
+    if len(env.observation_space.shape or ()) != 1 or not isinstance(env.action_space, gym.spaces.Discrete):
         env.close()
-        raise ValueError(f"{env_id} has observations {obs_space}; this DQN needs a 1-D Box.")
-    if not isinstance(action_space, gym.spaces.Discrete):
-        env.close()
-        raise ValueError(f"{env_id} has actions {action_space}; this DQN needs Discrete actions.")
+        raise ValueError(f"{env_id} has observations {env.observation_space} and actions {env.action_space}; this "
+                         "DQN needs a 1-D Box and Discrete actions.")  # fmt: skip
     return env
 
 
-# --------------------------------------------------------------------------------------
-# Evaluation: greedy episodes on env seeds of their own
-# --------------------------------------------------------------------------------------
-# Env seeds. Training starts its envs from seeds below 2**32 (new_run); the screen, the
-# check and `play` each draw theirs from a block of their own above it, so no two of them
-# ever start an episode from the same seed, for any run seed.
+BOX2D_INSTALL = "pip install box2d==2.3.10"
+
+
+# ---- Evaluation: greedy episodes on env seeds of their own, and the decision after each --------
+# Training seeds its envs below 2**32 (new_run); the screen, the check and `play` each seed theirs inside a block
+# of their own above it, so no two of them ever start an episode from the same seed, for any run seed.
 SEED_BLOCKS = {"screen": 1, "check": 2, "play": 3}  # block b holds the seeds [b * 2**32, (b + 1) * 2**32)
 PLAY_SEED = SEED_BLOCKS["play"] * 2**32
 
 
-def env_seeds(seed: int, use: str, count: int) -> list[int]:
-    """`count` consecutive env seeds of run `seed` for one use, all inside that use's block."""
-    start = int(np.random.SeedSequence([seed, SEED_BLOCKS[use]]).generate_state(1)[0]) % (2**32 - count)
-    return [SEED_BLOCKS[use] * 2**32 + start + i for i in range(count)]
+def eval_seed(seed: int, use: str) -> int:
+    """The env seed that every screen (or every check) of run `seed` starts from, inside that use's block."""
+    return SEED_BLOCKS[use] * 2**32 + int(np.random.SeedSequence([seed, SEED_BLOCKS[use]]).generate_state(1)[0] >> 1)
 
 
-def run_episodes(policy, envs: list[gym.Env], seeds: list[int], frames: list | None = None) -> list[float]:
-    """Play one episode in each env, side by side, with `policy` (a batch of states -> actions).
+def evaluation_envs(env_id: str, count: int, max_steps=None, render_mode=None) -> gym.vector.VectorEnv:
+    """`count` envs stepped as one: Gymnasium's NumPy version of the env where it has one (CartPole), else a loop."""
+    if render_mode == "rgb_array":
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # draw off-screen: no display needed
+    os.environ.setdefault("SDL_FRAMEBUFFER_ACCELERATION", "0")  # a window without OpenGL: its LLVM upsets TensorFlow
+    limit = {} if max_steps is None else {"max_episode_steps": max_steps}
+    return gym.make_vec(env_id, count, "sync" if render_mode == "human" else None, render_mode=render_mode, **limit)
 
-    Returns the episode returns. With `frames`, envs[0] (made with render_mode="rgb_array")
-    is rendered after every step and its frames appended to the list. Without, where Gymnasium
-    has a NumPy vector env of the kind (CartPole), it steps every episode at once (see vector_twin).
-    """
-    states = np.stack([env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]).astype(np.float32)
-    returns = np.zeros(len(envs))
-    running = np.ones(len(envs), dtype=bool)
-    twin = vector_twin(envs) if frames is None else None
-    if frames is not None:
-        frames.append(envs[0].render())
+
+def run_episodes(policy, envs: gym.vector.VectorEnv, seed: int, frames: list | None = None) -> list[float]:
+    """One episode in each of `envs`, started from `seed`, played by `policy` (a batch of states -> actions).
+
+    Returns the returns. With `frames` (envs made with render_mode="rgb_array"), the first episode's frames are
+    appended to it. An env whose episode has ended steps on with the others, unseen."""
+    states, _ = envs.reset(seed=seed)
+    returns, running = np.zeros(envs.num_envs), np.ones(envs.num_envs, dtype=bool)
+    frames is not None and frames.append(envs.render()[0])
     while running.any():
-        actions = policy(states)
-        if twin is not None:  # one step of all the episodes; those already ended step on, unseen
-            states, rewards, terminated, truncated, _ = twin.step(actions)
-            returns += rewards * running
-            running &= ~(terminated | truncated)
-            continue
-        for i in np.flatnonzero(running):
-            state, reward, terminated, truncated, _ = envs[i].step(int(actions[i]))
-            states[i] = state
-            returns[i] += reward
-            running[i] = not (terminated or truncated)
-            if frames is not None and i == 0:
-                frames.append(envs[0].render())
-    if twin is not None:
-        twin.close()
+        states, rewards, terminated, truncated, _ = envs.step(policy(np.asarray(states, np.float32)))
+        frames is not None and running[0] and frames.append(envs.render()[0])
+        returns += rewards * running
+        running &= ~(terminated | truncated)
     return returns.tolist()
 
 
-def vector_twin(envs: list[gym.Env]) -> gym.vector.VectorEnv | None:
-    """Gymnasium's own vector env of these envs' kind, its episodes starting where theirs now are; None if it has none.
+class Standing(NamedTuple):
+    """What a run's evaluations have decided so far; every checkpoint saves it."""
 
-    Stepping a list of envs costs Python per env and step: a NumPy vector env steps them all at once. It can start
-    from the single envs' states where both keep the physics in `.state` (CartPole: one column per env), and then
-    steps exactly as they would, bit for bit (tests/test_envs.py compares them).
-    """
-    spec, cores = envs[0].spec, [env.unwrapped for env in envs]
-    if spec is None or spec.vector_entry_point is None or any(env.render_mode is not None for env in envs):
-        return None
-    if not all(isinstance(getattr(core, "state", None), np.ndarray) for core in cores):
-        return None
-    twin = gym.make_vec(spec.id, len(envs), vectorization_mode="vector_entry_point",
-                        max_episode_steps=spec.max_episode_steps)  # fmt: skip
-    twin.reset(seed=0)  # then the state of every env is overwritten
-    starts = np.stack([core.state for core in cores], axis=1)
-    if getattr(twin.unwrapped, "state", None) is None or np.shape(twin.unwrapped.state) != starts.shape:
-        twin.close()
-        return None
-    twin.unwrapped.state = starts
-    return twin
+    best_screen: float = -math.inf  # the screen of the network in best.keras
+    best_check: float = -math.inf  # its check, once a check has passed (-inf before)
+    best_episode: int | None = None
+    screened_at: int | None = None  # the env step of the first screen at the threshold
+    solved_at: int | None = None  # the env step of the first passed check
 
 
-def random_policy(n_actions: int, seed: int):
-    rng = np.random.default_rng(seed)
-    return lambda states: rng.integers(n_actions, size=len(states))
+class Verdict(NamedTuple):
+    standing: Standing
+    check: bool = False  # play the check, then ask again with its mean
+    best: bool = False  # save the network as best.keras
+    solved: bool = False  # this evaluation is the first passed check
+    stop: bool = False  # end training
 
 
-# --------------------------------------------------------------------------------------
-# The bookkeeping of a run: one row per episode, evaluations, the best and periodic
-# checkpoints, the progress bar, TensorBoard, Ctrl-C.
-# --------------------------------------------------------------------------------------
-LOG_FIELDS = ["episode", "env_steps", "return", "length", "epsilon", "loss", "mean_q", "eval_return",
-              "check_return", "wall_seconds"]  # fmt: skip
+def judge(was: Standing, screen: float, check: float | None, threshold: float | None, step: int, episode: int,
+          early_stop: bool) -> Verdict:  # fmt: skip
+    """The decision after a screen (and, when one is due, its check), as a pure function of what it is given.
+
+    At the threshold a screen asks for the check, over other seeds; a passed check is "solved". Before that, a
+    higher screen than best.keras's makes the new best.keras; after it, only with a check at least as good."""
+    at_threshold, solved_before = threshold is not None and screen >= threshold, was.solved_at is not None
+    now = was._replace(screened_at=step) if at_threshold and was.screened_at is None else was
+    if check is None and (at_threshold and not solved_before or solved_before and screen > was.best_screen):
+        return Verdict(now, check=True)
+    if at_threshold and not solved_before and check >= threshold:
+        now = now._replace(best_screen=screen, best_check=check, best_episode=episode, solved_at=step)
+        return Verdict(now, best=True, solved=True, stop=early_stop)
+    if screen > was.best_screen and (not solved_before or check >= was.best_check):
+        best_check = check if solved_before else -math.inf
+        return Verdict(now._replace(best_screen=screen, best_check=best_check, best_episode=episode), best=True)
+    return Verdict(now)
 
 
-# Where a run's files go. Every run has a folder of its own in models/ and one of the same name in plots/,
-# numbered as the SB3 zoo numbers its runs: CartPole-v1_1, CartPole-v1_2, ... (`--name` sets the part before
-# the number). models/NAME holds the checkpoints and best.keras; plots/NAME the CSV, the plot and the
-# TensorBoard events. Both hold run.json: the run's id and the settings it started with. Every checkpoint's
-# state records the id and the plots folder, so a resume finds the run again, and a train never writes into
-# a folder that another run claimed: nothing a run wrote is ever deleted or overwritten by another.
+# ---- A run's folders --------------------------------------------------------------------
+# Each run has a folder in models/ and one of the same name in plots/, numbered as the SB3 zoo numbers its runs:
+# CartPole-v1_1, CartPole-v1_2, ... (`--name` sets the part before the number). models/RUN holds the checkpoints,
+# best.keras and run.json, the one file that says where the run's plots folder is and which checkpoint is its
+# latest; plots/RUN holds the CSV, the plot and TensorBoard's events. One command at a time holds a run (a lock
+# that the operating system frees when that command ends, however it ends), and a folder is a run's own only
+# where its run.json names it: a copied or moved folder resumes as a new run, and nothing is ever overwritten.
 @dataclasses.dataclass
 class RunPaths:
     models_dir: Path
     plots_dir: Path
-    run_id: str  # the same in both run.json files and every state file of the run
-
-    @property
-    def name(self) -> str:
-        return self.models_dir.name
+    name = property(lambda self: self.models_dir.name)
+    best = property(lambda self: self.models_dir / "best.keras")
+    log = property(lambda self: self.plots_dir / "training_log.csv")
+    plot = property(lambda self: self.plots_dir / "rewards.png")
 
     def checkpoint(self, episode: int) -> Path:
-        return self.models_dir / f"episode_{episode:04d}.keras"
+        """models/RUN/episode_NNNN.keras, or episode_NNNN_2.keras (and so on) where that name is taken."""
+        names = (f"episode_{episode:04d}{f'_{n}' if n > 1 else ''}.keras" for n in itertools.count(1))
+        return next(p for p in map(self.models_dir.joinpath, names) if not (p.exists() or state_path(p).exists()))
 
-    @property
-    def best(self) -> Path:
-        return self.models_dir / "best.keras"
-
-    @property
-    def log(self) -> Path:
-        return self.plots_dir / "training_log.csv"
-
-    @property
-    def plot(self) -> Path:
-        return self.plots_dir / "rewards.png"
-
-    def record(self, tensorboard: bool) -> dict:
-        """What a state file records of its run: the id, and its other folder relative to the checkpoints."""
-        return {"id": self.run_id, "name": self.name, "plots": os.path.relpath(self.plots_dir, self.models_dir),
-                "tensorboard": tensorboard}  # fmt: skip
-
-    def claim(self, config: Settings, resumed_from: Path | None) -> None:
-        """Write run.json into both (new, empty) folders."""
-        info = {"run": self.name, "id": self.run_id, "started": time.strftime("%Y-%m-%d %H:%M:%S"),
-                "resumed_from": resumed_from and str(resumed_from), "settings": dataclasses.asdict(config)}  # fmt: skip
-        for folder in (self.models_dir, self.plots_dir):
-            atomic_write(folder / "run.json", lambda tmp: Path(tmp).write_text(json.dumps(info, indent=1) + "\n"))
+    def write_run_file(self, **fields) -> None:
+        info = json.dumps(read_run_file(self.models_dir) | fields, indent=1)
+        atomic_write(self.models_dir / "run.json", lambda tmp: Path(tmp).write_text(info + "\n"))
 
 
-def run_id_in(folder: Path) -> str | None:
-    """The id in a folder's run.json, or None."""
+def read_run_file(folder: Path) -> dict:
+    """A run folder's run.json, or {} where there is none (or none readable)."""
+    with contextlib.suppress(OSError, ValueError):
+        return dict(json.loads((folder / "run.json").read_text()))
+    return {}
+
+
+def lock(folder: Path):
+    """Claim a run's folder for this command, or refuse while another holds it. Returns the open lock file."""
     try:
-        return json.loads((folder / "run.json").read_text())["id"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
+        handle = open(folder / ".lock", "a")  # noqa: SIM115 - held open by the run; closed by train_and_save
+        if os.name == "nt":
+            __import__("msvcrt").locking(handle.fileno(), 2, 1)  # LK_NBLCK: lock without waiting
+        else:
+            __import__("fcntl").flock(handle, 6)  # LOCK_EX | LOCK_NB: an exclusive lock, without waiting
+        return handle
+    except OSError as error:
+        raise ValueError(f"{folder} is in use by another command that trains it now ({error.strerror}): wait for "
+                         "it to end, or resume into a new run with --name NAME.") from None  # fmt: skip
 
 
-def new_run_paths(models_root, plots_root, prefix: str, config: Settings, resumed_from: Path | None = None) -> RunPaths:
-    """Claim the next free PREFIX_N in both roots, a run of its own whatever else is there, and write its run.json."""
+def new_run_paths(models_root, plots_root, prefix: str, settings: Settings, resumed_from=None):
+    """Claim the next free PREFIX_N, a run of its own whatever else is there: its paths and its lock."""
     roots, pattern = [Path(models_root), Path(plots_root)], re.compile(re.escape(prefix) + r"_(\d+)")
-    taken = [
-        int(m[1]) for root in roots if root.is_dir() for path in root.iterdir() if (m := pattern.fullmatch(path.name))
-    ]
-    number = max(taken, default=0) + 1
-    while True:
-        made = []
-        try:
-            for root in dict.fromkeys(roots):  # once, where both roots are one folder
-                (root / f"{prefix}_{number}").mkdir(parents=True)  # fails if it exists: a run beside this one took N
-                made.append(root / f"{prefix}_{number}")
-            break
-        except OSError as error:
-            for folder in made:
-                folder.rmdir()  # empty: made just now
-            if not isinstance(error, FileExistsError):
-                raise ValueError(f"cannot write to folder {root} ({error.strerror}).") from None
-            number += 1
-    paths = RunPaths(roots[0] / f"{prefix}_{number}", roots[1] / f"{prefix}_{number}", uuid.uuid4().hex)
-    paths.claim(config, resumed_from)
-    return paths
+    taken = [int(m[1]) for root in roots if root.is_dir() for p in root.iterdir() if (m := pattern.fullmatch(p.name))]
+    try:
+        for number in itertools.count(max(taken, default=0) + 1):
+            paths = RunPaths(roots[0] / f"{prefix}_{number}", roots[1] / f"{prefix}_{number}")
+            with contextlib.suppress(FileExistsError):  # a run that started beside this one took N: the next
+                paths.models_dir.mkdir(parents=True)
+                break
+        handle = lock(paths.models_dir)
+        paths.plots_dir.mkdir(parents=True, exist_ok=True)  # the same folder, where both roots are one
+        paths.write_run_file(folder=str(paths.models_dir.resolve()), plots=str(paths.plots_dir.resolve()),
+                             prefix=prefix, latest=None, resumed_from=resumed_from and str(resumed_from),
+                             settings=dataclasses.asdict(settings))  # fmt: skip
+    except OSError as error:  # a root that is a file, or cannot be written
+        raise ValueError(f"cannot make the run's folders in {models_root} and {plots_root} ({error}).") from None
+    return paths, handle
 
 
-def run_paths(config: Settings, models_root, plots_root, prefix: str | None, checkpoint: Path | None = None,
-              record: dict | None = None) -> tuple[RunPaths, str | None]:  # fmt: skip
-    """Where a run writes: a new run's folders, claimed; or, resuming its latest checkpoint, a run's own."""
-    if record is None:
-        return new_run_paths(models_root or "models", plots_root or "plots", prefix or config.env_id, config), None
-    saved = record["run"]
-    own = RunPaths(checkpoint.parent, Path(os.path.normpath(checkpoint.parent / saved["plots"])), saved["id"])
-    last = max(own.models_dir.glob("episode_*.keras"), key=saved_env_steps, default=checkpoint)  # where it left off
-    at_home = run_id_in(own.models_dir) == own.run_id  # in its run's folder, not copied away from it
-    home = (own.models_dir.parent, own.plots_dir.parent) if at_home else (Path("models"), Path("plots"))
-    roots = (Path(models_root or home[0]), Path(plots_root or home[1]))
-    asked = bool(prefix) or roots != home  # a new run there
-    reasons = {  # for a new run, the first that applies
-        f"{checkpoint.parent} is not the folder of the run that saved {checkpoint.name}": not at_home,
-        f"{checkpoint.name} is not where {own.name} left off": checkpoint.name == own.best.name,
-        f"{own.name} went on past {checkpoint.name} ({last.name})": saved_env_steps(last) > record["env_steps"],
-    }
-    why = next((reason for reason, applies in reasons.items() if applies), None)
-    if not asked and why is None:  # the run's latest checkpoint: the run goes on
-        if run_id_in(own.plots_dir) not in (None, own.run_id):
-            raise ValueError(f"{own.plots_dir} holds another run's files (its run.json): move them, or resume into "
-                             "a new run with --name NAME.")  # fmt: skip
-        own.plots_dir.mkdir(parents=True, exist_ok=True)
-        return own, f"resuming {own.name} at {checkpoint.name}"
-    paths = new_run_paths(*roots, prefix or saved["name"].rpartition("_")[0] or config.env_id, config, checkpoint)
-    reason = "as asked," if asked else f"{why}, so"
-    return paths, f"note: {reason} this resume is a new run, {paths.name} ({own.name} stays as it is)"
+def resume_paths(checkpoint: Path, settings: Settings, models_root, plots_root, name: str | None):
+    """Where a resume writes, its lock, and the line that says which: the checkpoint's own run where it is the
+    latest checkpoint of a run at home (its run.json names this folder) and no other folder was asked; else a new
+    run, beside the source if that is at home."""
+    folder, info = checkpoint.parent, read_run_file(checkpoint.parent)
+    home = info.get("folder") == str(folder.resolve())
+    why = next((why for why, applies in [
+        (f"{folder} holds no run.json", not info),
+        (f"{folder} was copied or moved from {info.get('folder')}", not home),
+        (f"{checkpoint.name} is not where {folder.name} left off ({info.get('latest')})", checkpoint.name != info.get("latest")),
+        ("as asked (--name, --models-dir or --plots-dir)", name or models_root or plots_root)] if applies), None)  # fmt: skip
+    if why is None:
+        handle = lock(folder)
+        if read_run_file(folder).get("latest") != checkpoint.name:  # it went on while this command started
+            handle.close()
+            raise ValueError(f"{folder.name} went on past {checkpoint.name}: resume {folder} for its latest.")
+        return RunPaths(folder, Path(info["plots"])), handle, f"resuming {folder.name} at {checkpoint.name}"
+    models_root = models_root or (folder.parent if home else "models")
+    plots_root = plots_root or (Path(info["plots"]).parent if home else "plots")
+    prefix = name or info.get("prefix") or settings.env_id
+    paths, handle = new_run_paths(models_root, plots_root, prefix, settings, checkpoint)
+    return paths, handle, f"note: {why}, so this resume is a new run, {paths.models_dir} ({folder} stays as it is)"
+
+
+# ---- The bookkeeping: CSV rows, evaluations, best.keras and checkpoints, progress bar, TensorBoard, Ctrl-C ----
+LOG_FIELDS = ["episode", "env_steps", "return", "length", "epsilon", "loss", "mean_q", "eval_return",
+              "check_return", "wall_seconds"]  # fmt: skip
 
 
 class RunLog(Bookkeeping):
     """Part 2's bookkeeping: what happens each time the training loop hands over finished episodes."""
 
-    def __init__(self, config: Settings, paths: RunPaths, progress: bool = True, tensorboard: bool = False):
+    def __init__(self, config: Settings, paths: RunPaths, progress=True, tensorboard=False, saved: dict | None = None):
         super().__init__()
         self.config, self.paths, self.tensorboard = config, paths, tensorboard
         self.threshold = gym.spec(config.env_id).reward_threshold  # 475 for CartPole-v1
-        self.rows: list[dict] = []  # one per episode
-        self.final_rows: list[dict] = []  # an evaluation at a budget's end, after the last episode: in the CSV only
-        self.checkpoints: list[int] = []  # episodes with a checkpoint, for the plot
-        self.best_eval, self.best_check, self.best_episode = -math.inf, -math.inf, None
-        self.passed_check = False
-        self.screen_step: int | None = None  # the first screen at the threshold
-        self.solved_step: int | None = None  # the first passed check
-        self.next_eval = config.eval_every
-        self.last_eval_step: int | None = None  # the env step of the last evaluation
-        self.best_digest: str | None = None  # weights_digest of the network in best.keras
-        self.best_weights: list[np.ndarray] = []  # that network's weights: every state holds them (restore_best)
-        self.best_due = False  # best.keras is saved at the end of the step, with the step's bookkeeping done
+        saved = saved or {"rows": [], "checkpoints": [], "standing": {}, "next_eval": config.eval_every,
+                          "last_eval_step": None, "wall_seconds": 0.0, "env_steps": 0}  # fmt: skip
+        self.rows: list[dict] = saved["rows"]  # one per episode, and one per evaluation after the last episode
+        self.returns = [row["return"] for row in self.rows if row["episode"] != ""]
+        self.checkpoints: list[int] = saved["checkpoints"]  # the episodes with a checkpoint, for the plot
+        self.standing = Standing(**saved["standing"])
+        self.next_eval, self.last_eval_step = saved["next_eval"], saved["last_eval_step"]
+        self.started = time.perf_counter() - saved["wall_seconds"]
+        self.best_due = False  # best.keras is saved once the step's bookkeeping is done
         self.signal: int | None = None  # the signal that stopped training, if any
-        self.loop_over = False  # once the training loop has returned, a signal changes nothing: the saves finish
-        self.resumed_from: Path | None = None  # the checkpoint this run resumed from, never overwritten
-        self.last_checkpoint: Path | None = None  # written by finish()
-        self.started = time.perf_counter()
-        # The screen and the check play fixed seeds of their own: a check never replays the screen.
-        self.screen = (env_seeds(config.seed, "screen", config.eval_episodes), [])
-        self.check = (env_seeds(config.seed, "check", config.confirm_episodes), [])
-        # The bar counts the budget that ends the run: episodes if that many full-length ones fit in total_steps.
-        limit = gym.spec(config.env_id).max_episode_steps
-        self.in_steps = not (limit and config.episodes * limit <= config.total_steps)
-        total = last_step(config) if self.in_steps else config.episodes
-        self.bar = tqdm(total=total, disable=not progress, unit="step" if self.in_steps else "ep", dynamic_ncols=True)
+        self.save_error: OSError | None = None  # a save that failed (a full disk): training stopped there
+        self.last_checkpoint: Path | None = None
+        self.envs = {}  # the screen's and the check's, made on first use
+        self.bar = tqdm(total=last_step(config), initial=saved["env_steps"], disable=not progress, unit="step",
+                        dynamic_ncols=True)  # fmt: skip
         self.writer = tf.summary.create_file_writer(str(paths.plots_dir)) if tensorboard else None
 
-    SAVED = ("rows", "checkpoints", "best_eval", "best_check", "best_episode", "passed_check", "screen_step",
-             "solved_step", "next_eval", "last_eval_step", "best_digest", "final_rows")  # fmt: skip
+    best_episode = property(lambda self: self.standing.best_episode)
+    solved_step = property(lambda self: self.standing.solved_at)
 
-    def state(self) -> dict:
+    def state(self, run: Run) -> dict:
         """What resuming needs to carry the log on (JSON)."""
-        return {name: getattr(self, name) for name in self.SAVED} | {"wall_seconds": self.seconds()}
-
-    def load(self, state: dict, run: Run) -> None:
-        for name in self.SAVED:
-            setattr(self, name, state[name])
-        self.started = time.perf_counter() - state["wall_seconds"]
-        self.advance(run, resumed=True)
-        if self.passed_check:  # resuming a run that had passed: it goes on with the smaller steps (the state wins)
-            self.slow_down(run)
-
-    def seconds(self) -> float:
-        return time.perf_counter() - self.started
-
-    def advance(self, run: Run, resumed: bool = False) -> None:
-        self.bar.update((run.env_steps if self.in_steps else run.episodes) - self.bar.n)
-        if resumed:  # the steps before the resume are no part of its rate
-            self.bar.last_print_n = self.bar.n
+        return {"rows": self.rows, "checkpoints": self.checkpoints, "standing": self.standing._asdict(),
+                "next_eval": self.next_eval, "last_eval_step": self.last_eval_step,
+                "wall_seconds": time.perf_counter() - self.started, "env_steps": run.env_steps}  # fmt: skip
 
     def say(self, line: str) -> None:
         self.bar.write(line)
         sys.stdout.flush()
 
     def episodes_finished(self, run: Run, returns: np.ndarray, lengths: np.ndarray, epsilon: float) -> None:
-        first = run.episodes - len(returns) + 1
+        first, seconds = run.episodes - len(returns) + 1, time.perf_counter() - self.started
         for episode, episode_return, length in zip(range(first, run.episodes + 1), returns, lengths):
+            self.returns.append(float(episode_return))
             self.rows.append(self.row(run, episode=episode, **{"return": float(episode_return)}, length=int(length),
                                       epsilon=round(epsilon, 4)))  # fmt: skip
-            self.to_tensorboard(run, self.rows[-1])
-        self.advance(run)
-        recent = [row["return"] for row in self.rows[-20:]]
-        postfix = {"return": f"{returns[-1]:.0f}", "mean20": f"{np.mean(recent):.0f}", "eps": f"{epsilon:.2f}"}
-        if self.in_steps:  # the bar counts env steps (and shows their rate): the episode count beside it
-            postfix = {"episode": run.episodes} | postfix
-        else:
-            postfix["steps/s"] = f"{run.env_steps / self.seconds():.0f}"
-        self.bar.set_postfix(postfix, refresh=False)
+            self.scalars(run.env_steps, {"charts/episodic_return": episode_return, "charts/episodic_length": length,
+                                         "charts/epsilon": epsilon, "charts/SPS": run.env_steps / seconds,
+                                         "losses/td_loss": run.loss, "losses/mean_max_q": run.mean_q})  # fmt: skip
+        self.bar.update(run.env_steps - self.bar.n)
+        mean20 = np.mean(self.returns[-20:])
+        self.bar.set_postfix(
+            episode=run.episodes, ret=f"{returns[-1]:.0f}", mean20=f"{mean20:.0f}", eps=f"{epsilon:.2f}"
+        )
         if run.env_steps >= self.next_eval:
             self.next_eval = (run.env_steps // self.config.eval_every + 1) * self.config.eval_every
             self.evaluate(run)
-        # Saved last, once this step's bookkeeping is done: a checkpoint resumes exactly from here.
-        # (The episode count passed a multiple of checkpoint_every during this step.)
+        # Saved last, once this step's bookkeeping is done, so that a checkpoint resumes exactly from here.
         if (first - 1) // self.config.checkpoint_every != run.episodes // self.config.checkpoint_every:
-            self.save(run, self.paths.checkpoint(run.episodes))
+            self.save(run)
         self.save_best_if_due(run)
 
     def row(self, run: Run, **fields) -> dict:
-        """A CSV row at this env step; one holding only a final evaluation leaves the episode's fields empty."""
+        """A CSV row at this env step; one holding only an evaluation leaves the episode's fields empty."""
+        loss, mean_q = ("" if math.isnan(v) else round(v, 5) for v in (run.loss, run.mean_q))
+        seconds = round(time.perf_counter() - self.started, 3)
         return {name: "" for name in LOG_FIELDS} | fields | {
-            "env_steps": run.env_steps, "loss": _rounded(run.loss), "mean_q": _rounded(run.mean_q),
-            "wall_seconds": round(self.seconds(), 3)}  # fmt: skip
+            "env_steps": run.env_steps, "loss": loss, "mean_q": mean_q, "wall_seconds": seconds}  # fmt: skip
 
-    def greedy_mean(self, run: Run, seeds_and_envs: tuple[list[int], list[gym.Env]]) -> float:
-        seeds, envs = seeds_and_envs
-        if not envs:  # made on first use
-            envs.extend(make_single_env(self.config.env_id) for _ in seeds)
-        return float(np.mean(run_episodes(run.agent.greedy_actions, envs, seeds)))
+    def greedy_mean(self, run: Run, use: str) -> float:
+        """The mean return of the greedy policy over the screen's (or the check's) episodes."""
+        if use not in self.envs:
+            count = self.config.eval_episodes if use == "screen" else self.config.confirm_episodes
+            self.envs[use] = evaluation_envs(self.config.env_id, count)
+        mean = float(np.mean(run_episodes(run.agent.greedy_actions, self.envs[use], eval_seed(self.config.seed, use))))
+        self.scalars(run.env_steps, {f"eval/{use}_return": mean})
+        return mean
 
     def evaluate(self, run: Run) -> None:
-        """The screen; at the threshold the larger check; and best.keras. Logged on the row of this env step."""
-        if self.rows and self.rows[-1]["env_steps"] == run.env_steps:
-            row = self.rows[-1]
-        else:  # the final evaluation, steps after the last episode: a row of its own
-            row = self.row(run)
-            self.final_rows.append(row)
-        self.last_eval_step = run.env_steps
-        row["eval_return"] = screen = self.greedy_mean(run, self.screen)
-        self.scalars(run.env_steps, {"eval/screen_return": screen})
-        at_threshold = self.threshold is not None and screen >= self.threshold
-        if at_threshold and self.screen_step is None:
-            self.screen_step = run.env_steps
-            self.say(f"screen: greedy evaluation {screen:.1f} >= {self.threshold:g} at episode {run.episodes}, env "
-                     f"step {run.env_steps}; checking over {self.config.confirm_episodes} other episodes")  # fmt: skip
-        if at_threshold and not self.passed_check:
-            row["check_return"] = check = self.checked(run)
-            if check >= self.threshold:
-                self.pass_check(run, screen, check)
-                return
-            self.say(f"check over {self.config.confirm_episodes} greedy episodes: mean return {check:.1f}, "
-                     "training on")  # fmt: skip
-        if screen > self.best_eval:
-            # Once a check has passed, best.keras only gives way to a model whose own check is as good.
-            check = -math.inf
-            if self.passed_check:
-                row["check_return"] = check = self.checked(run)
-            if check >= self.best_check:
-                self.save_best(run, screen, check)
-
-    def checked(self, run: Run) -> float:
-        check = self.greedy_mean(run, self.check)
-        self.scalars(run.env_steps, {"eval/check_return": check})
-        return check
-
-    def pass_check(self, run: Run, screen: float, check: float) -> None:
-        self.passed_check, self.solved_step = True, run.env_steps
-        self.save_best(run, screen, check)
-        self.say(f"solved: check over {self.config.confirm_episodes} greedy episodes: mean return {check:.1f} >= "
-                 f"{self.threshold:g} at episode {run.episodes}, env step {run.env_steps}, "
-                 f"{self.seconds():.1f} s of training")  # fmt: skip
-        if self.config.early_stop:
-            self.stop = True  # finish() fills the bar: an early stop is the goal reached, not a crash
-            self.bar.set_postfix_str(f"solved at episode {run.episodes}")
-            return self.say("stopping")
-        self.slow_down(run)
-        self.say(f"training on with learning rate {self.config.solved_learning_rate:g}, "
-                 f"target tau {self.config.solved_target_tau:g}")  # fmt: skip
+        """The screen, the check if judge asks for one, and what judge decides, on the row of this env step."""
+        if not (self.rows and self.rows[-1]["env_steps"] == run.env_steps):
+            self.rows.append(self.row(run))  # an evaluation after the last episode, at a budget's end
+        row, self.last_eval_step, config, check = self.rows[-1], run.env_steps, self.config, None
+        row["eval_return"] = screen = self.greedy_mean(run, "screen")
+        args = (self.threshold, run.env_steps, run.episodes, config.early_stop)
+        verdict = judge(self.standing, screen, None, *args)
+        if verdict.check:
+            row["check_return"] = check = self.greedy_mean(run, "check")
+            verdict = judge(self.standing, screen, check, *args)
+        where, of = f"at episode {run.episodes}, env step {run.env_steps}", f"{config.confirm_episodes} greedy episodes"
+        if verdict.standing.screened_at != self.standing.screened_at:
+            self.say(f"screen: greedy evaluation {screen:.1f} >= {self.threshold:g} {where}; checking over {of}")
+        if check is not None and self.standing.solved_at is None and not verdict.solved:
+            self.say(f"check over {of}: mean return {check:.1f}, training on")
+        self.standing, self.best_due, self.stop = (
+            verdict.standing,
+            self.best_due or verdict.best,
+            self.stop or verdict.stop,
+        )
+        if verdict.solved:
+            self.say(f"solved: check over {of}: mean return {check:.1f} >= {self.threshold:g} {where}, "
+                     f"{time.perf_counter() - self.started:.1f} s of training")  # fmt: skip
+            self.say("stopping" if self.stop else f"training on with learning rate {config.solved_learning_rate:g}, "
+                     f"target tau {config.solved_target_tau:g}")  # fmt: skip
+            self.slow_down(run)
 
     def slow_down(self, run: Run) -> None:
         # A DQN that trains on at full speed tends to unlearn a policy that works: a solved
@@ -868,164 +731,45 @@ class RunLog(Bookkeeping):
         run.agent.optimizer.learning_rate.assign(self.config.solved_learning_rate)
         run.agent.tau.assign(self.config.solved_target_tau)
 
-    def save_best(self, run: Run, screen: float, check: float) -> None:
-        self.best_eval, self.best_check, self.best_episode = screen, check, run.episodes
-        self.best_weights = run.agent.q_network.get_weights()
-        self.best_digest, self.best_due = weights_digest(run.agent.q_network), True
+    def save(self, run: Run) -> None:
+        """A checkpoint of the run as it is, named in run.json as the latest, and the CSV as it is."""
+        path = self.paths.checkpoint(run.episodes)
+        self.checkpoints += [run.episodes] if run.episodes not in self.checkpoints else []
+        save_checkpoint(path, run, self.state(run), self.tensorboard)
+        self.paths.write_run_file(latest=path.name)
+        self.last_checkpoint = path
+        write_log(self.paths.log, self.rows)
 
     def save_best_if_due(self, run: Run) -> None:
-        """best.keras, saved after the step's periodic checkpoint: a resume from it repeats and skips nothing."""
         if self.best_due:
+            save_checkpoint(self.paths.best, run, self.state(run), self.tensorboard)
             self.best_due = False
-            self.save(run, self.paths.best)
-
-    def save(self, run: Run, path: Path) -> None:
-        if path != self.paths.best and run.episodes not in self.checkpoints:
-            self.checkpoints.append(run.episodes)
-        save_checkpoint(path, run, self)
-        if path != self.paths.best:
-            write_log(self.paths.log, self.csv_rows())
-
-    def csv_rows(self) -> list[dict]:
-        """The episodes' rows, and the final evaluations' rows in their place (by env step)."""
-        return sorted(self.rows + self.final_rows, key=lambda row: row["env_steps"])  # stable: episodes first
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
+        """TensorBoard scalars against env steps, named as CleanRL names them (the losses: the last update's)."""
         if self.writer is not None:
             with self.writer.as_default(step=step):
                 for name, value in values.items():
                     tf.summary.scalar(name, value)
 
-    def to_tensorboard(self, run: Run, row: dict) -> None:
-        """An episode's scalars, named and meant as CleanRL's, against env steps."""
-        values = {"charts/episodic_return": row["return"], "charts/episodic_length": row["length"],
-                  "charts/epsilon": row["epsilon"], "charts/SPS": run.env_steps / self.seconds()}  # fmt: skip
-        self.scalars(run.env_steps, values)
-
-    def record_updates(self, run: Run) -> None:
-        """TensorBoard: the loss and Q of each compiled update (train_every env steps), at its env step."""
-        learn = run.agent.learn
-
-        def learn_and_record(batches: Batch) -> tuple[float, float]:
-            loss, mean_q = learn(batches)
-            # Not CleanRL's losses/q_values (the mean Q(s, a) of the actions taken): the mean max_a Q(s, a) of
-            # the call's last mini-batch after its updates. td_loss is the mean over the call's gradient steps.
-            self.scalars(run.env_steps, {"losses/td_loss": loss, "losses/mean_max_q": mean_q})
-            return loss, mean_q
-
-        run.agent.learn = learn_and_record
-
     def finish(self, run: Run) -> None:
         """After the loop: an evaluation if the run ended on its budget, the last checkpoint, CSV, plot."""
         if self.signal is None and self.last_eval_step != run.env_steps:
             self.evaluate(run)  # every run that ends on its budget ends with an evaluation of its last network
-        path = self.paths.checkpoint(run.episodes)
-        if path == self.resumed_from:  # no episode since the resume: a name of its own, the old one stays
-            path = path.with_name(f"{path.stem}_step_{run.env_steps}.keras")
-        self.last_checkpoint = path
-        self.save(run, path)
+        self.save(run)
         self.save_best_if_due(run)
-        fig = plot_rewards(self.csv_rows(), self.threshold, self.checkpoints, self.best_episode)
-        atomic_write(self.paths.plot, fig.savefig)
+        atomic_write(
+            self.paths.plot, plot_rewards(self.rows, self.threshold, self.checkpoints, self.best_episode).savefig
+        )
         if self.signal is None:  # the run reached its end: the bar ends full
-            self.advance(run)
             self.bar.total = self.bar.n
-            self.bar.refresh()
+
+    def close(self) -> None:
         self.bar.close()
-        for env in self.screen[1] + self.check[1]:
-            env.close()
+        for envs in self.envs.values():
+            envs.close()
         if self.writer is not None:
             self.writer.flush()
-
-    @contextlib.contextmanager
-    def stopping_on_signals(self):
-        """SIGINT (Ctrl-C) and SIGTERM end training after the current step, not in the middle of it; saves finish."""
-
-        def handler(signum, frame):
-            if not self.loop_over:
-                self.signal, self.stop = self.signal or signum, True
-
-        previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
-        try:
-            yield
-        finally:
-            for s, old in previous.items():
-                signal.signal(s, old)
-
-
-def _rounded(value: float, digits: int = 5):
-    return "" if math.isnan(value) else round(value, digits)
-
-
-def train_and_save(config: Settings, models_dir=None, plots_dir=None, resume=None, progress=True, tensorboard=None,
-                   name: str | None = None) -> RunLog:  # fmt: skip
-    """Train with Part 2's bookkeeping, into a run of its own: checkpoints, best.keras, the CSV log, the plot.
-
-    A new run goes to MODELS_DIR/NAME_N and PLOTS_DIR/NAME_N (models, plots, the env id by default). A resume
-    goes on in its own run's folders from that run's latest checkpoint; from any other, it is a new run.
-    Everything is checked before any folder is made.
-    """
-    check_settings(config)
-    resume = resume and Path(resume)
-    arrays, record = load_state(resume) if resume else ({}, None)
-    if record is not None:
-        check_resume(config, record, resume)
-        tensorboard = record["run"]["tensorboard"] if tensorboard is None else tensorboard
-    if tensorboard and importlib.util.find_spec("tensorboard") is None:
-        raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard.")
-    paths, note = run_paths(config, models_dir, plots_dir, name, resume, record)
-    log = RunLog(config, paths, progress, bool(tensorboard))
-    if note:
-        log.say(note)
-    # From here on a signal (set-up included) ends training after its step, and the saves complete.
-    with log.stopping_on_signals():
-        run = new_run(config)
-        if record is not None:
-            note = restore(run, log, resume, arrays, record)
-            log.resumed_from = resume
-            restore_best(run, log)
-            if note:
-                log.say(note)
-            if log.passed_check:
-                log.say(f"note: this run passed its check at env step {log.solved_step}, so it trains on with "
-                        f"learning rate {config.solved_learning_rate:g} and target tau {config.solved_target_tau:g} "
-                        "(the solved_* settings; learning_rate and target_tau apply before a check)")  # fmt: skip
-        if log.writer is not None:
-            log.record_updates(run)
-        train(run, log)
-        log.loop_over = True
-        at_end = run.env_steps >= config.total_steps or run.episodes >= config.episodes
-        if log.signal is not None and (at_end or (log.passed_check and config.early_stop)):
-            log.signal = None  # it came after the last step: the run had ended and finishes as usual
-        log.finish(run)
-    run.envs.close()
-    return log
-
-
-def check_resume(config: Settings, record: dict, checkpoint: Path) -> None:
-    """Refuse, before anything is written, a resume that cannot go on with these settings."""
-    name, saved, state = checkpoint.name, record["config"], record["log"]
-    for field, flag in (("env_id", "--env"), ("hidden_units", "--hidden-units")):
-        had = tuple(saved[field]) if field == "hidden_units" else saved[field]
-        if getattr(config, field) != had:
-            raise ValueError(f"{flag} gives {field} {getattr(config, field)}, but {name}'s network was made for "
-                             f"{had}: drop {flag} to resume it, or train a new run.")  # fmt: skip
-    if record["model_digest"] != file_digest(checkpoint):
-        raise ValueError(f"{checkpoint} and {state_path(checkpoint).name} are from different saves (a file was "
-                         "replaced, or a save was cut short): resume from another checkpoint.")  # fmt: skip
-    if record["env_steps"] % config.num_envs:  # train_every counts in steps of all envs together
-        raise ValueError(f"--num-envs {config.num_envs} does not fit {name}: its {record['env_steps']} env steps "
-                         "are not a multiple of it.")  # fmt: skip
-    if state["passed_check"] and config.early_stop:
-        raise ValueError(f"{name} comes from a run that passed its check at env step {state['solved_step']} and so "
-                         "stops there; pass --no-early-stop to train it on with the solved_* step sizes.")  # fmt: skip
-    steps, episodes = record["env_steps"], record["episodes"]
-    where = f"{name} is at episode {episodes}, env step {steps}"
-    budget = f"(--episodes {config.episodes}, --total-steps {config.total_steps})"
-    if steps > last_step(config) or episodes > config.episodes:
-        raise ValueError(f"{where}, past the budget {budget}: raise it to train on.")
-    if (steps == last_step(config) or episodes == config.episodes) and state["last_eval_step"] == steps:
-        raise ValueError(f"{where}: already at the budget {budget}; raise --episodes or --total-steps to train on.")
 
 
 def last_step(config: Settings) -> int:
@@ -1033,20 +777,88 @@ def last_step(config: Settings) -> int:
     return -(-config.total_steps // config.num_envs) * config.num_envs
 
 
-def restore_best(run: Run, log: RunLog) -> None:
-    """A new run from a checkpoint starts with the best.keras its log names, from the state: it can be played."""
-    if log.best_weights and file_digest(log.paths.best) != log.best_digest:
-        model = keras.models.clone_model(run.agent.q_network)
-        model.set_weights(log.best_weights)
-        atomic_write(log.paths.best, model.save)
+def train_and_save(config: Settings, models_dir=None, plots_dir=None, resume=None, progress=True, tensorboard=None,
+                   name: str | None = None) -> RunLog:  # fmt: skip
+    """Train with Part 2's bookkeeping, into a run of its own: checkpoints, best.keras, the CSV log, the plot.
+
+    A new run goes to MODELS_DIR/NAME_N and PLOTS_DIR/NAME_N (models, plots, the env id by default). A resume
+    goes on in its own run's folders from that run's latest checkpoint; from any other, it is a new run. All is
+    checked before any folder is made. A save that fails (a full disk) stops training: see log.save_error."""
+    check_settings(config)
+    if name is not None and not re.fullmatch(r"[A-Za-z0-9][\w.-]{0,79}", name):
+        raise ValueError(f"--name {name!r} must be 1-80 letters, digits, '.', '_' or '-', the first a letter or digit.")
+    arrays, record = read_state(Path(resume)) if resume else ({}, None)
+    if record is not None:
+        check_resume(config, record, Path(resume))
+        tensorboard = record["tensorboard"] if tensorboard is None else tensorboard
+    if tensorboard and importlib.util.find_spec("tensorboard") is None:
+        raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard.")
+    if record is None:
+        (paths, handle), note, saved = new_run_paths(models_dir or "models", plots_dir or "plots",
+                                                     name or config.env_id, config), None, None  # fmt: skip
+    else:
+        paths, handle, note = resume_paths(Path(resume), config, models_dir, plots_dir, name)
+        saved, standing = record["log"], record["log"]["standing"]
+        if not note.startswith("resuming"):  # a new run: its best.keras and its checkpoints start afresh
+            fresh = Standing(screened_at=standing["screened_at"], solved_at=standing["solved_at"])._asdict()
+            saved = saved | {"checkpoints": [], "standing": fresh}
+    log = RunLog(config, paths, progress, bool(tensorboard), saved)
+    log.last_checkpoint = resume and Path(resume)  # until this run saves one of its own
+
+    def stop_after_this_step(signum, frame):  # Ctrl-C or SIGTERM: training ends after its step; the saves complete
+        log.signal, log.stop = log.signal or signum, True
+
+    previous = {s: signal.signal(s, stop_after_this_step) for s in STOP_SIGNALS}
+    try:
+        if note:
+            log.say(note)
+        run = new_run(config)
+        if record is not None:
+            resume_run(run, log, Path(resume), arrays, record)
+        train(run, log)
+        for s in STOP_SIGNALS:
+            signal.signal(s, signal.SIG_IGN)  # the saves that follow finish, whatever comes
+        if (
+            run.env_steps >= config.total_steps
+            or run.episodes >= config.episodes
+            or config.early_stop
+            and log.solved_step
+        ):
+            log.signal = None  # a signal after the last step: the run had ended, and it finishes as usual
+        log.finish(run)
+        run.envs.close()
+    except OSError as error:  # a full disk, a folder made read-only or replaced by a file
+        log.save_error = error
+    finally:
+        for s, old in previous.items():
+            signal.signal(s, old)
+        handle.close()
+        log.close()
+    return log
 
 
-# --------------------------------------------------------------------------------------
-# Saving and resuming. Every file is written to a temporary name in its folder and then
-# renamed over the target, so an interrupted save never leaves a half-written file.
-# A checkpoint is NAME.keras (the Q-network, plain Keras) and NAME.state.npz beside it:
-# arrays and one JSON record, never pickle, holding everything the next step depends on.
-# --------------------------------------------------------------------------------------
+def check_resume(config: Settings, record: dict, checkpoint: Path) -> None:
+    """Refuse, before anything is written, a resume that cannot go on with these settings."""
+    name, saved, steps, episodes = checkpoint.name, record["config"], record["env_steps"], record["episodes"]
+    for field, had in (("env_id", saved["env_id"]), ("hidden_units", tuple(saved["hidden_units"]))):
+        if getattr(config, field) != had:
+            raise ValueError(f"--{field.replace('_', '-')} gives {getattr(config, field)}, but {name}'s network was "
+                             f"made for {had}: drop the flag to resume it, or train a new run.")  # fmt: skip
+    if steps % config.num_envs:  # train_every counts in steps of all envs together
+        raise ValueError(f"--num-envs {config.num_envs} does not fit {name}: its {steps} env steps are not a multiple.")
+    if record["log"]["standing"]["solved_at"] is not None and config.early_stop:
+        raise ValueError(f"{name} comes from a run that passed its check and so stops there; pass --no-early-stop "
+                         "to train it on with the solved_* step sizes.")  # fmt: skip
+    at_end = steps == last_step(config) or episodes == config.episodes
+    if steps > last_step(config) or episodes > config.episodes or at_end and record["log"]["last_eval_step"] == steps:
+        raise ValueError(f"{name} is at episode {episodes}, env step {steps}: at or past the budget; raise "
+                         "--episodes or --total-steps to train on.")  # fmt: skip
+
+
+# ---- Saving and resuming ------------------------------------------------------------------
+# Every file is written to a temporary name in its folder and then renamed over the target, so an interrupted
+# save never leaves a half-written file. A checkpoint is NAME.keras (the Q-network, plain Keras) and
+# NAME.state.npz beside it: arrays and one JSON record, never pickle, holding everything the next step depends on.
 def atomic_write(path: Path, write) -> None:
     """Call write(temporary_path), then move the result to `path` in one step (os.replace)."""
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")  # the same suffix: Keras checks it
@@ -1054,7 +866,8 @@ def atomic_write(path: Path, write) -> None:
         write(str(tmp))
         os.replace(tmp, path)
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
         raise
 
 
@@ -1062,185 +875,115 @@ def state_path(checkpoint: Path) -> Path:
     return checkpoint.with_suffix(".state.npz")
 
 
-def weights_digest(model: keras.Model) -> str:
-    """A fingerprint of a network's weights; a state file holds its model's, so the two cannot be mixed up."""
-    return hashlib.sha256(b"".join(np.ascontiguousarray(w).tobytes() for w in model.get_weights())).hexdigest()
-
-
-def file_digest(path: Path) -> str | None:
-    try:
-        return weights_digest(load_q_network(path))
-    except ValueError:  # missing or unreadable
-        return None
-
-
-def saved_record(checkpoint: Path) -> dict:
-    """The JSON record of the state beside a checkpoint (its settings, counters, ...), or {} without a readable one."""
-    try:
-        with np.load(state_path(checkpoint), allow_pickle=False) as state:
-            return dict(json.loads(str(state["record"])))
-    except Exception:
-        return {}
-
-
-def saved_env_steps(checkpoint: Path) -> int:
-    """The env step a checkpoint was saved at, or -1 without a readable state."""
-    return int(saved_record(checkpoint).get("env_steps", -1))
-
-
-def trained_env_id(checkpoint: Path) -> str | None:
-    """The env a checkpoint was trained on, from its state; None without one (a model file alone)."""
-    return saved_record(checkpoint).get("config", {}).get("env_id")
-
-
-def env_snapshot(run: Run) -> tuple[list[dict], np.ndarray] | None:
-    """Each env's own state mid-episode (classic-control envs keep it in `.state`), or None."""
-    snapshot = []
-    for i, env in enumerate(run.envs.unwrapped.envs):
-        core = env.unwrapped
-        if not isinstance(getattr(core, "state", None), np.ndarray):
-            return None
-        limit = time_limit(env)
-        snapshot.append({"state": core.state.tolist(), "elapsed_steps": limit and limit._elapsed_steps,
-                         "steps_beyond_terminated": getattr(core, "steps_beyond_terminated", None),
-                         "rng": core.np_random.bit_generator.state, "return": float(run.envs.episode_returns[i]),
-                         "length": int(run.envs.episode_lengths[i])})  # fmt: skip
-    return snapshot, run.states
-
-
-def time_limit(env: gym.Env) -> gym.wrappers.TimeLimit | None:
-    """The TimeLimit wrapper around an env, which counts the steps of the episode in progress."""
-    while isinstance(env, gym.Wrapper) and not isinstance(env, gym.wrappers.TimeLimit):
-        env = env.env
-    return env if isinstance(env, gym.wrappers.TimeLimit) else None
-
-
-def restore_envs(run: Run, snapshot: list[dict], states: np.ndarray) -> None:
-    for i, (env, saved) in enumerate(zip(run.envs.unwrapped.envs, snapshot, strict=True)):
-        core = env.unwrapped
-        core.state = np.array(saved["state"])
-        if saved["steps_beyond_terminated"] is not None:
-            core.steps_beyond_terminated = saved["steps_beyond_terminated"]
-        core.np_random.bit_generator.state = saved["rng"]
-        if saved["elapsed_steps"] is not None:
-            time_limit(env)._elapsed_steps = saved["elapsed_steps"]
-        run.envs.episode_returns[i], run.envs.episode_lengths[i] = saved["return"], saved["length"]
-    run.states = states.astype(run.states.dtype)
-
-
-def save_checkpoint(path: Path, run: Run, log: RunLog) -> None:
-    """Write `path` and its resume state beside it."""
-    agent, memory = run.agent, run.memory
+def save_checkpoint(path: Path, run: Run, log_state: dict, tensorboard: bool) -> None:
+    """Write `path` and its resume state beside it (the state first: a .keras file is whole only with its state)."""
+    agent, memory, envs = run.agent, run.memory, run.envs.unwrapped.envs
     arrays = {f"target_{i}": w for i, w in enumerate(agent.target_network.get_weights())}
     arrays |= {f"optimizer_{i}": v.numpy() for i, v in enumerate(agent.optimizer.variables)}
-    if memory.transitions:  # the replay memory, oldest first
-        dtypes = (np.float32, np.int32, np.float32, np.float32, bool)  # those of a sampled Batch
-        columns = zip(Transition._fields, zip(*memory.transitions), dtypes)
-        arrays |= {f"memory_{name}": np.array(column, dtype) for name, column, dtype in columns}
-    arrays |= {f"best_{i}": w for i, w in enumerate(log.best_weights)}  # best.keras's network, see restore_best
-    snapshot = env_snapshot(run)
-    if snapshot is not None:
-        arrays["env_observations"] = snapshot[1]
-    record = {"run": log.paths.record(log.tensorboard), "config": dataclasses.asdict(run.config),
-              "env_steps": run.env_steps, "episodes": run.episodes,
-              "loss": run.loss, "mean_q": run.mean_q, "exploration_rng": run.rng.bit_generator.state,
-              "replay_rng": memory.rng.bit_generator.state, "envs": snapshot and snapshot[0],
-              "log": log.state(), "model_digest": weights_digest(agent.q_network)}  # fmt: skip
-    arrays["record"] = np.array(json.dumps(record))
-
-    def write_state(tmp):
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-
-    atomic_write(state_path(path), write_state)
+    columns = zip(*memory.transitions) if memory.transitions else [[]] * 5
+    dtypes = (np.float32, np.int32, np.float32, np.float32, bool)  # those of a sampled Batch
+    arrays |= {f"memory_{name}": np.array(c, d) for name, c, d in zip(Transition._fields, columns, dtypes)}
+    # Each env's episode in progress: classic-control envs keep their physics in `.state` (Box2D's keep it elsewhere,
+    # and their episodes restart on resume), its random stream, and the return and length so far.
+    episodes = [{"state": env.unwrapped.state.tolist(), "rng": env.unwrapped.np_random.bit_generator.state,
+                 "return": float(run.envs.episode_returns[i]), "length": int(run.envs.episode_lengths[i])}
+                for i, env in enumerate(envs) if isinstance(getattr(env.unwrapped, "state", None), np.ndarray)]  # fmt: skip
+    record = {"config": dataclasses.asdict(run.config), "tensorboard": tensorboard, "env_steps": run.env_steps,
+              "episodes": run.episodes, "loss": run.loss, "mean_q": run.mean_q, "log": log_state,
+              "exploration_rng": run.rng.bit_generator.state, "replay_rng": memory.rng.bit_generator.state,
+              "envs": episodes if len(episodes) == len(envs) else None}  # fmt: skip
+    arrays |= {"observations": run.states, "record": np.array(json.dumps(record))}
+    atomic_write(state_path(path), lambda tmp: np.savez(open(tmp, "wb"), **arrays))  # noqa: SIM115
     atomic_write(path, agent.q_network.save)
 
 
-def load_state(checkpoint: Path) -> tuple[dict[str, np.ndarray], dict]:
+def read_state(checkpoint: Path) -> tuple[dict[str, np.ndarray], dict]:
     """The arrays and the JSON record saved beside a checkpoint."""
     sidecar = state_path(checkpoint)
     if not checkpoint.is_file():
         raise ValueError(f"checkpoint {checkpoint} does not exist.")
     if not sidecar.is_file():
-        raise ValueError(f"{checkpoint} has no {sidecar.name} beside it: it can be played, not resumed.")
+        raise ValueError(f"{checkpoint} has no {sidecar.name} beside it, so it cannot be resumed (play can play it).")
     try:
         with np.load(sidecar, allow_pickle=False) as state:
             arrays = {name: state[name] for name in state.files}
         record = json.loads(str(arrays.pop("record")))
+        record["log"]["standing"]  # that of this version of the script
+        return arrays, record
     except Exception:
-        raise ValueError(f"{sidecar} is not a resume state written by this script.") from None
-    if "run" not in record:
-        raise ValueError(f"{sidecar} was written by an older version of this script: {checkpoint.name} can be "
-                         "played, not resumed.")  # fmt: skip
-    return arrays, record
+        raise ValueError(f"{sidecar} is damaged (a save cut short?) or not written by this version of the script: "
+                         "resume from another checkpoint of the run, which starts a new run.") from None  # fmt: skip
 
 
-def find_checkpoint(path: str | os.PathLike, to_resume: bool) -> Path:
-    """A checkpoint, or a run's folder: its latest checkpoint to resume, its best.keras to play."""
-    path = Path(path)
-    if not path.is_dir():
-        return path
-    if not to_resume:
-        if not (path / "best.keras").is_file():
-            raise ValueError(f"{path} is a folder with no best.keras in it: give a .keras file to play.")
-        return path / "best.keras"
-    latest = max(path.glob("episode_*.keras"), key=saved_env_steps, default=None)
-    if latest is None or saved_env_steps(latest) < 0:
-        raise ValueError(f"{path} is a folder with no checkpoint to resume in it: give a .keras file.")
-    return latest
-
-
-def restore(run: Run, log: RunLog, checkpoint: Path, arrays: dict[str, np.ndarray], record: dict) -> str | None:
-    """Load a checkpoint (checked by check_resume) into a fresh run and its log; a note if the episodes restart."""
-    agent = run.agent
+def resume_run(run: Run, log: RunLog, checkpoint: Path, arrays: dict[str, np.ndarray], record: dict) -> None:
+    """Load a checkpoint (checked by check_resume) into a fresh run: every weight, counter and random stream."""
+    agent, config, envs, snapshot = run.agent, run.config, run.envs.unwrapped.envs, record["envs"]
     try:
         agent.q_network.set_weights(load_q_network(checkpoint).get_weights())
         agent.target_network.set_weights([arrays[f"target_{i}"] for i in range(len(agent.target_network.weights))])
         for i, variable in enumerate(agent.optimizer.variables):
-            if variable is not agent.optimizer.learning_rate:  # the settings' rate, see RunLog.load
+            if variable is not agent.optimizer.learning_rate:  # the settings' rate (slow_down, below)
                 variable.assign(arrays[f"optimizer_{i}"])
-        memory_fields = [f"memory_{name}" for name in Transition._fields]  # absent while the memory was empty
-        memory = [arrays[name] for name in memory_fields] if memory_fields[0] in arrays else []
-        for row in zip(*memory):
-            run.memory.store(*row)
+        for transition in zip(*(arrays[f"memory_{name}"] for name in Transition._fields)):
+            run.memory.store(*transition)
         run.rng.bit_generator.state = record["exploration_rng"]
         run.memory.rng.bit_generator.state = record["replay_rng"]
-        run.env_steps, run.episodes = record["env_steps"], record["episodes"]
-        run.loss, run.mean_q = record["loss"], record["mean_q"]
-        log.load(record["log"], run)
-        log.best_weights = [arrays[f"best_{i}"] for i in range(len(agent.q_network.weights))] if log.best_digest else []
-        snapshot = record["envs"]
-        if snapshot and len(snapshot) == run.config.num_envs:
-            restore_envs(run, snapshot, arrays["env_observations"])
-            return None
+        run.env_steps, run.episodes, run.loss, run.mean_q = (record[k] for k in ("env_steps", "episodes", "loss",
+                                                                                 "mean_q"))  # fmt: skip
+        for i, (env, saved) in enumerate(zip(envs, snapshot if snapshot and len(snapshot) == len(envs) else [])):
+            env.unwrapped.state = np.array(saved["state"])
+            env.unwrapped.np_random.bit_generator.state = saved["rng"]
+            env._elapsed_steps = saved["length"]  # TimeLimit's count of the episode's steps: it has no public setter
+            run.envs.episode_returns[i], run.envs.episode_lengths[i] = saved["return"], saved["length"]
+            run.states = arrays["observations"].astype(run.states.dtype)
     except (KeyError, ValueError, TypeError):
         raise ValueError(f"cannot resume from {checkpoint}: its saved state does not fit this run.") from None
-    return f"note: the episodes in progress at {checkpoint.name} could not be restored; they restart."
+    if not (snapshot and len(snapshot) == len(envs)):
+        log.say(f"note: the episodes in progress at {checkpoint.name} could not be restored; they restart.")
+    if log.solved_step is not None:
+        log.slow_down(run)
+        log.say(f"note: this run passed its check at env step {log.solved_step}, so it trains on with learning rate "
+                f"{config.solved_learning_rate:g} and target tau {config.solved_target_tau:g} (the solved_* "
+                "settings; learning_rate and target_tau apply before a check)")  # fmt: skip
 
 
-def load_q_network(path: str | os.PathLike, env: gym.Env | None = None) -> keras.Model:
-    """Load a .keras Q-network safely (no embedded code runs) and check that it fits `env`."""
+def find_checkpoint(path: str | os.PathLike, to_resume: bool) -> Path:
+    """A checkpoint, or a run's folder: its latest checkpoint (run.json names it) to resume, its best.keras to play."""
     path = Path(path)
-    if not path.is_file():
+    if path.name.endswith(".state.npz"):  # the state of NAME.keras: that checkpoint
+        return path.with_name(path.name.removesuffix(".state.npz") + ".keras")
+    if path.is_dir() and not to_resume:
+        if not (path / "best.keras").is_file():
+            raise ValueError(f"{path} is a folder with no best.keras in it: give a .keras file to play.")
+        return path / "best.keras"
+    if path.is_dir() and not read_run_file(path).get("latest"):
+        raise ValueError(
+            f"{path} is not a run's folder with a checkpoint (its run.json names none): give a .keras file."
+        )
+    return path / read_run_file(path)["latest"] if path.is_dir() else path
+
+
+def load_q_network(path: str | os.PathLike, envs: gym.vector.VectorEnv | None = None) -> keras.Model:
+    """Load a .keras Q-network safely (no embedded code runs) and check that it fits `envs`."""
+    if not Path(path).is_file():
         raise ValueError(f"checkpoint {path} does not exist.")
-    if not zipfile.is_zipfile(path):
-        raise ValueError(f"{path} is not a Keras model file (.keras).")
     try:
         model = keras.models.load_model(path, compile=False, safe_mode=True)
     except Exception as error:
         if "safe_mode" in str(error):
             raise ValueError(f"{path} carries code (a Lambda layer); refusing to run it.") from None
-        raise ValueError(f"{path} is not a loadable Keras model ({type(error).__name__}).") from None
-    if env is not None:
-        obs_dim, n_actions = env.observation_space.shape[0], int(env.action_space.n)
-        if model.input_shape[1:] != (obs_dim,) or model.output_shape[1:] != (n_actions,):
+        raise ValueError(f"{path} is not a loadable Keras model file (.keras).") from None
+    if envs is not None:
+        shapes = model.input_shape[1:], model.output_shape[1:]
+        needed = envs.single_observation_space.shape, (int(envs.single_action_space.n),)
+        if shapes != needed:
             raise ValueError(
-                f"{path} maps {model.input_shape[1:]} to {model.output_shape[1:]}, but "
-                f"{env.spec.id} needs ({obs_dim},) to ({n_actions},)."
+                f"{path} maps {shapes[0]} to {shapes[1]}, but {envs.spec.id} needs {needed[0]} to {needed[1]}."
             )
     return model
 
 
+# ---- The log and the plot -----------------------------------------------------------------
 def write_log(path: Path, rows: list[dict]) -> None:
     def write(tmp):
         with open(tmp, "w", newline="") as f:
@@ -1252,14 +995,12 @@ def write_log(path: Path, rows: list[dict]) -> None:
 
 
 def plot_rewards(rows: list[dict], threshold: float | None, checkpoints: list[int], best_episode, x: str = "episode"):
-    """The training curve: returns, rolling mean, greedy evaluations, threshold, checkpoints."""
+    """The training curve: returns, rolling mean, greedy evaluations, threshold, checkpoints, best.keras."""
     from matplotlib.figure import Figure  # imported here: only needed once training is done
 
-    episodes = [r for r in rows if r["episode"] != ""]  # not a final evaluation's row of its own
-    xs = np.array([r[x] for r in episodes])
-    returns = np.array([r["return"] for r in episodes], dtype=float)
-    window = 20
-    rolling = np.array([returns[max(0, i - window + 1) : i + 1].mean() for i in range(len(returns))])
+    episodes = [r for r in rows if r["episode"] != ""]  # not an evaluation's row of its own
+    xs, returns, window = [r[x] for r in episodes], np.array([r["return"] for r in episodes], dtype=float), 20
+    rolling = [returns[max(0, i - window + 1) : i + 1].mean() for i in range(len(returns))]
     evals, episode = [], 0  # (x, eval_return, the episode count then)
     for r in rows:
         episode = r["episode"] or episode
@@ -1270,12 +1011,10 @@ def plot_rewards(rows: list[dict], threshold: float | None, checkpoints: list[in
     ax.plot(xs, returns, color="tab:blue", alpha=0.3, lw=1, label="return per episode")
     ax.plot(xs, rolling, color="tab:blue", lw=2, label=f"rolling mean ({window} episodes)")
     if evals:
-        ax.plot([e[0] for e in evals], [e[1] for e in evals], "o-", color="tab:orange", ms=4, lw=1,
-                label="greedy evaluation (mean)")  # fmt: skip
+        ax.plot(*zip(*[e[:2] for e in evals]), "o-", color="tab:orange", ms=4, lw=1, label="greedy evaluation (mean)")
     if threshold is not None:
         ax.axhline(threshold, color="tab:green", ls="--", lw=1, label=f"solved ({threshold:g})")
-    saved = set(checkpoints)
-    marks = [r[x] for r in episodes if r["episode"] in saved]
+    marks = [r[x] for r in episodes if r["episode"] in set(checkpoints)]
     if marks:
         ax.plot(marks, np.full(len(marks), ax.get_ylim()[0]), "|", color="gray", ms=12, label="checkpoint")
     best = sorted((e for e in evals if e[2] == best_episode), key=lambda e: e[1])  # the best one at that count
@@ -1287,26 +1026,22 @@ def plot_rewards(rows: list[dict], threshold: float | None, checkpoints: list[in
     return fig
 
 
-# --------------------------------------------------------------------------------------
-# Playing a checkpoint headless (and an optional GIF of the first episode)
-# --------------------------------------------------------------------------------------
-def save_gif(frames: list, path: Path, fps: float, every: int = 2, scale: float = 0.5) -> None:
-    """Write every `every`-th rgb_array frame, resized by `scale`, as a looping GIF in real time."""
-    from PIL import Image  # Pillow comes with matplotlib
-
-    images = [Image.fromarray(f) for f in frames[::every]]
-    size = (int(images[0].width * scale), int(images[0].height * scale))
-    images = [image.resize(size) for image in images]
-
-    def write(tmp):
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=1000 * every / fps, loop=0)
-
-    atomic_write(path, write)
-
-
-def has_display() -> bool:
-    """Whether a window can open: always on macOS and Windows, with an X or Wayland display on Linux."""
-    return not sys.platform.startswith("linux") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+# ---- Playing a checkpoint: headless, into a GIF, or in a window -----------------------------
+def check_play(episodes: int, seed: int, max_steps: int | None, gif: str | None, human: bool) -> None:
+    """Refuse, in one sentence, what play cannot do."""
+    has_display = not sys.platform.startswith("linux") or os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    for wrong, why in [
+        (human and gif, "give --human or --gif, not both."),
+        (human and not has_display, "--human needs a display and none was found (DISPLAY is not set): play "
+                                    "headless, or write an animation with --gif PATH."),
+        (episodes <= 0, f"--episodes must be a positive whole number, got {episodes}."),
+        (max_steps is not None and max_steps <= 0, f"--max-steps must be a positive whole number, got {max_steps}."),
+        (seed < 0, f"--seed must be a whole number of at least 0, got {seed}."),
+        (gif and (Path(gif).is_dir() or not Path(gif).resolve().parent.is_dir()),
+         f"--gif {gif} must name a file in a folder that exists, such as plots/agent.gif."),
+    ]:  # fmt: skip
+        if wrong:
+            raise ValueError(why)
 
 
 def play(checkpoint: str | None, env_id: str | None = None, episodes: int = 10, seed: int = PLAY_SEED,
@@ -1314,81 +1049,49 @@ def play(checkpoint: str | None, env_id: str | None = None, episodes: int = 10, 
          echo=print) -> list[float]:  # fmt: skip
     """Replay a checkpoint (or the random agent with checkpoint=None) with its greedy policy.
 
-    Headless by default; `human` shows the episodes one after another in a window, in real time. Without
-    `env_id`, the env the checkpoint was trained on (read from its state), else CartPole-v1.
-    """
-    env_id = env_id or (checkpoint and trained_env_id(Path(checkpoint))) or "CartPole-v1"
-    if human and gif:
-        raise ValueError("give --human or --gif, not both.")
-    if human and not has_display():
-        raise ValueError("--human needs a display and none was found (DISPLAY is not set): play headless, "
-                         "or write an animation with --gif PATH.")  # fmt: skip
-    if episodes <= 0:
-        raise ValueError(f"episodes must be a positive whole number, got {episodes}.")
-    if max_steps is not None and max_steps <= 0:
-        raise ValueError(f"max_steps must be a positive whole number, got {max_steps}.")
-    if gif is not None and not Path(gif).resolve().parent.is_dir():
-        raise ValueError(f"the folder of --gif {gif} does not exist.")
-    if gif is not None and Path(gif).is_dir():
-        raise ValueError(f"--gif {gif} is a folder: give a file name, such as {Path(gif) / 'agent.gif'}.")
-    seeds = list(range(seed, seed + episodes))
-    if human:  # one window, one episode after another
-        envs = [make_single_env(env_id, "human", max_steps)]
-    else:  # every episode side by side, headless
-        envs = [make_single_env(env_id, "rgb_array" if gif and i == 0 else None, max_steps) for i in range(episodes)]
+    Headless by default, every episode side by side; `human` shows them one after another in a window, in real
+    time. Without `env_id`, the env the checkpoint was trained on (read from its state), else CartPole-v1."""
+    check_play(episodes, seed, max_steps, gif, human)
+    with contextlib.suppress(ValueError):  # a model file alone has no state to say which env
+        env_id = env_id or checkpoint and read_state(Path(checkpoint))[1]["config"]["env_id"]
+    env_id = env_id or "CartPole-v1"
+    make_single_env(env_id).close()  # refuses an env this DQN cannot drive
+    envs = evaluation_envs(env_id, 1 if human else episodes, max_steps, "human" if human else gif and "rgb_array")
     if checkpoint is None:
-        policy = random_policy(int(envs[0].action_space.n), seed)
+        rng = np.random.default_rng(seed)
+        policy = lambda states: rng.integers(envs.single_action_space.n, size=len(states))  # noqa: E731
     else:
-        model = load_q_network(checkpoint, envs[0])
-        policy = greedy_policy(model)
+        policy = greedy_policy(load_q_network(checkpoint, envs))
     frames = [] if gif else None
-    if human:
-        returns = [run_episodes(policy, envs, [s])[0] for s in seeds]
+    if human:  # one window, one episode after another
+        returns = [run_episodes(policy, envs, seed + i)[0] for i in range(episodes)]
     else:
-        returns = run_episodes(policy, envs, seeds, frames)
-    fps = envs[0].metadata.get("render_fps", 50)
-    for e in envs:
-        e.close()
-    for i, (s, r) in enumerate(zip(seeds, returns), 1):
-        echo(f"episode {i} (seed {s}): return {r:g}")
-    echo(f"mean return {np.mean(returns):.1f} over {episodes} episodes")
-    if gif:
-        save_gif(frames, Path(gif), fps)
+        returns = run_episodes(policy, envs, seed, frames)
+    envs.close()
+    for i, episode_return in enumerate(returns, 1):
+        echo(f"episode {i}: return {episode_return:g}")
+    echo(f"mean return {np.mean(returns):.1f} over {episodes} episodes (seed {seed})")
+    if gif:  # every second frame at half size, in real time
+        from PIL import Image  # Pillow comes with matplotlib
+
+        images = [Image.fromarray(frame) for frame in frames[::2]]
+        images = [image.resize((image.width // 2, image.height // 2)) for image in images]
+        duration = 2000 / envs.metadata.get("render_fps", 50)
+        atomic_write(Path(gif), lambda tmp: images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                                                           duration=duration, loop=0))  # fmt: skip
         echo(f"wrote {gif}: the first episode, {len(frames) - 1} steps")
     return returns
 
 
-# --------------------------------------------------------------------------------------
-# Command line: every Settings field is a flag of the same name.
-# --------------------------------------------------------------------------------------
+# ---- The command line: every Settings field is a flag of the same name, read before TensorFlow loads ----
 def field_docs(cls) -> dict[str, str]:
     """The docstring under each dataclass field, read from the source (used as --help text)."""
     docs = {}
     for klass in reversed(cls.__mro__[:-1]):
-        previous = None
-        for node in ast.parse(inspect.getsource(klass)).body[0].body:
-            if isinstance(node, ast.AnnAssign):
-                previous = node.target.id
-            elif isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant) and previous:
-                docs[previous], previous = node.value.value, None
+        body = ast.parse(inspect.getsource(klass)).body[0].body
+        docs |= {a.target.id: b.value.value for a, b in zip(body, body[1:]) if isinstance(a, ast.AnnAssign)
+                 and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)}  # fmt: skip
     return docs
-
-
-ALIASES = {"env_id": ["--env"], "steps_per_execution": ["--gradient-steps"]}
-
-
-def add_config_flags(parser: argparse.ArgumentParser) -> None:
-    docs, defaults = field_docs(Settings), Settings()
-    for f in dataclasses.fields(Settings):
-        flags = ["--" + f.name.replace("_", "-"), *ALIASES.get(f.name, [])]
-        help_text = f"{docs.get(f.name, '').rstrip('.')} (default: {getattr(defaults, f.name)})".replace("%", "%%")
-        if f.type == "bool":
-            parser.add_argument(*flags, action=argparse.BooleanOptionalAction, default=None, help=help_text)
-        elif f.name == "hidden_units":  # the flag alone, with no width, gives a linear Q-function
-            parser.add_argument(*flags, type=int, nargs="*", default=None, metavar="N", help=help_text)
-        else:
-            kind = {"int": int, "float": float, "str": str}[f.type]
-            parser.add_argument(*flags, type=kind, default=None, help=help_text, dest=f.name)
 
 
 class Parser(argparse.ArgumentParser):
@@ -1401,41 +1104,39 @@ class Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(description="Deep Q-learning on CartPole-v1 with TensorFlow/Keras.")
     commands = parser.add_subparsers(dest="command", required=True)
-    t = commands.add_parser(
-        "train",
-        help="train a DQN",
-        description=(
-            "Train a DQN. Each run gets folders of its own, MODELS_DIR/NAME_N and PLOTS_DIR/NAME_N (N counts up "
-            "from 1): checkpoints episode_NNNN.keras and best.keras (the best greedy evaluation so far) in the "
-            "first, the log training_log.csv and the plot rewards.png in the second."
-        ),
-    )
+    t = commands.add_parser("train", help="train a DQN", description=(
+        "Train a DQN. Each run gets folders of its own, MODELS_DIR/NAME_N and PLOTS_DIR/NAME_N (N counts up from 1): "
+        "checkpoints episode_NNNN.keras and best.keras (the best greedy evaluation so far) in the first, the log "
+        "training_log.csv and the plot rewards.png in the second."))  # fmt: skip
     t.add_argument("--preset", choices=sorted(PRESETS),
                    help="starting hyperparameters: ours (default) or the article's (article)")  # fmt: skip
     t.add_argument("--models-dir", help="where the runs' checkpoint folders go (default: models)")
     t.add_argument("--plots-dir", help="where the runs' log and plot folders go (default: plots)")
     t.add_argument("--name", help="the run's name, before its number (default: the env id, as in CartPole-v1_1)")
     t.add_argument("--resume", metavar="CHECKPOINT",
-                   help="continue a run from any checkpoint it wrote (or its folder: the latest one), exactly where "
-                        "it was: weights, target network, optimizer, replay memory, random streams, episodes in "
-                        "progress and the CSV. From the run's latest checkpoint it goes on in the run's own folders; "
-                        "from another, or with --name/--models-dir/--plots-dir, it is a new run. Its saved settings "
-                        "apply, flags given override them")  # fmt: skip
-    t.add_argument(
-        "--tensorboard",
-        action=argparse.BooleanOptionalAction,
-        help="also write TensorBoard scalars to the run's plots folder (see: tensorboard --logdir plots)",
-    )
+                   help="continue a run exactly where a checkpoint left it (weights, target network, optimizer, "
+                        "replay memory, random streams, episodes in progress, the CSV); a run's folder means its "
+                        "latest checkpoint, which goes on in the run's own folders. From any other checkpoint, or "
+                        "with --name/--models-dir/--plots-dir, it is a new run. Its saved settings apply, flags "
+                        "given override them")  # fmt: skip
+    t.add_argument("--tensorboard", action=argparse.BooleanOptionalAction,
+                   help="also write TensorBoard scalars into the run's plots folder (tensorboard --logdir plots)")  # fmt: skip
     t.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_config_flags(t)
+    docs, defaults = field_docs(Settings), Settings()
+    for f in dataclasses.fields(Settings):
+        names = [f"--{f.name.replace('_', '-')}"] + (["--env"] if f.name == "env_id" else [])
+        kind = {"type": {"int": int, "float": float, "str": str}.get(f.type)}  # a bool: --x and --no-x
+        kind = {"action": argparse.BooleanOptionalAction} if f.type == "bool" else kind
+        kind = {"type": int, "nargs": "*", "metavar": "N"} if f.name == "hidden_units" else kind  # none: a linear Q
+        t.add_argument(*names, **kind, dest=f.name,
+                       help=f"{docs[f.name].rstrip('.')} (default: {getattr(defaults, f.name)})".replace("%", "%%"))  # fmt: skip
 
     p = commands.add_parser("play", help="replay a checkpoint with its greedy policy (headless, or --human)")
-    p.add_argument("checkpoint", nargs="?", help="a .keras file, e.g. models/cartpole_dqn.keras")
+    p.add_argument("checkpoint", nargs="?", help="a .keras file, e.g. models/cartpole_dqn.keras, or a run's folder")
     p.add_argument("--random", action="store_true", help="play the random agent instead")
     p.add_argument("--env", help="environment id (default: the one the checkpoint was trained on, else CartPole-v1)")
     p.add_argument("--episodes", type=int, default=10, help="episodes to play (default: 10)")
-    p.add_argument("--seed", type=int, default=PLAY_SEED,
-                   help="seed of the first episode (default: the start of a block no training run uses)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=PLAY_SEED, help="the episodes' seed (default: one no training uses)")
     p.add_argument("--max-steps", type=int, help="episode step limit, e.g. 5000 to lift CartPole's 500")
     p.add_argument("--gif", metavar="PATH", help="write an animation of the first episode")
     p.add_argument("--human", action="store_true", help="watch the episodes in a window (needs a display)")
@@ -1448,16 +1149,52 @@ def config_from_args(args) -> Settings:
                          "given override them).")  # fmt: skip
     base = PRESETS[args.preset or "default"]
     if args.resume:  # the settings the checkpoint was trained with
-        saved = load_state(args.resume)[1]["config"]
-        try:
-            base = Settings(**{**saved, "hidden_units": tuple(saved["hidden_units"])})
-        except TypeError:
-            raise ValueError(f"{state_path(args.resume)} holds settings this script does not know.") from None
-    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)}
-    overrides = {name: value for name, value in given.items() if value is not None}
-    if "hidden_units" in overrides:
-        overrides["hidden_units"] = tuple(overrides["hidden_units"])
-    return dataclasses.replace(base, **overrides)
+        saved = read_state(args.resume)[1]["config"]
+        base = Settings(**saved | {"hidden_units": tuple(saved["hidden_units"])})
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings) if getattr(args, f.name) is not None}
+    return dataclasses.replace(
+        base, **given | ({"hidden_units": tuple(args.hidden_units)} if args.hidden_units else {})
+    )
+
+
+def command_line(interpreter: str, *words) -> str:
+    """A command to paste: the interpreter as this command ran (relative to this folder where that is shorter) and
+    the script as it was typed, quoted for the shell of this system (cmd.exe's rules on Windows)."""
+    with contextlib.suppress(ValueError):  # on Windows, a path on another drive has no relative form
+        relative = os.path.relpath(interpreter)
+        interpreter = relative if len(relative) < len(interpreter) and os.sep in relative else interpreter
+    words = [interpreter, *map(str, words)]
+    return subprocess.list2cmdline(words) if os.name == "nt" else shlex.join(words)
+
+
+def load_tensorflow() -> None:
+    """Import TensorFlow (seconds) without the C++ notes it prints as it loads, whatever TF_CPP_MIN_LOG_LEVEL says.
+
+    XLA's compiled code is kept on disk, so that only a machine's first run compiles (2-3 s of each command): an
+    entry is loaded only for the same graph. DQN_XLA_CACHE=DIR keeps it in DIR, =off nowhere."""
+    global tf, keras, layers
+    version, flags = importlib.metadata.version("tensorflow"), os.environ.get("TF_XLA_FLAGS", "")
+    cache = os.environ.get("DQN_XLA_CACHE") or str(
+        Path.home() / ".cache" / "dqn_cartpole" / f"xla-tensorflow-{version}"
+    )
+    with contextlib.suppress(OSError):  # a folder that cannot be written would fail the first compiled call
+        if cache != "off" and "persistent_cache" not in flags and not Path(cache).mkdir(parents=True, exist_ok=True):
+            if os.access(cache, os.W_OK):
+                os.environ["TF_XLA_FLAGS"] = f"{flags} --tf_xla_persistent_cache_directory={cache}".strip()
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    stderr, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 2)
+    try:
+        import keras
+        import tensorflow as tf
+        from keras import layers
+    finally:
+        os.dup2(stderr, 2)
+        os.close(stderr)
+        os.close(devnull)
+    with contextlib.suppress(RuntimeError):  # fixed already where TensorFlow ran an op before this
+        tf.config.threading.set_intra_op_parallelism_threads(1)  # one thread per pool: the network is tiny,
+        tf.config.threading.set_inter_op_parallelism_threads(1)  # and a run repeats bit for bit
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -1466,11 +1203,15 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "play":
             if args.random == (args.checkpoint is not None):
                 raise ValueError("give either a CHECKPOINT to play or --random, not both or neither.")
+            check_play(args.episodes, args.seed, args.max_steps, args.gif, args.human)
             checkpoint = args.checkpoint and find_checkpoint(args.checkpoint, to_resume=False)
+            load_tensorflow()
             play(checkpoint, args.env, args.episodes, args.seed, args.max_steps, args.gif, human=args.human)
             return 0
         args.resume = args.resume and find_checkpoint(args.resume, to_resume=True)
         config = config_from_args(args)
+        check_settings(config)
+        load_tensorflow()
         log = train_and_save(config, args.models_dir, args.plots_dir, args.resume, not args.quiet, args.tensorboard,
                              args.name)  # fmt: skip
     except ValueError as error:
@@ -1478,16 +1219,24 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:  # Ctrl-C while playing or starting up: nothing to save
         return 130
+    again = f"continue with: {command_line(sys.executable, sys.argv[0], 'train', '--resume', log.last_checkpoint)}"
+    if log.save_error is not None:
+        print(f"error: could not write {log.save_error.filename} ({log.save_error.strerror}); the run's last good "
+              f"checkpoint is {log.last_checkpoint}", file=sys.stderr)  # fmt: skip
+        print(again if log.last_checkpoint else "no checkpoint was saved: train again once the disk has room")
+        return 1
     if log.signal is not None:
         print(f"stopped by {signal.Signals(log.signal).name}: saved {log.last_checkpoint}, {log.paths.log} "
               f"and {log.paths.plot}")  # fmt: skip
-        print(f"continue with: python dqn_cartpole.py train --resume {shlex.quote(str(log.last_checkpoint))}")
+        print(again)
         return 128 + log.signal
-    best = f"best greedy evaluation {log.best_eval:.1f} at episode {log.best_episode}"
-    print(f"done: {log.paths.name}, {len(log.rows)} episodes; {best} -> {log.paths.best}")
+    best = f"best greedy evaluation {log.standing.best_screen:.1f} at episode {log.best_episode}"
+    print(f"done: {log.paths.name}, {len(log.returns)} episodes; {best} -> {log.paths.best}")
     print(f"log: {log.paths.log}  plot: {log.paths.plot}")
     return 0
 
 
 if __name__ == "__main__":
     sys.exit(main())
+else:  # imported (the notebook, the tests): TensorFlow now
+    load_tensorflow()
