@@ -488,7 +488,8 @@ def run_episodes(policy, envs: gym.vector.VectorEnv, seed: int, frames: list | N
     return returns.tolist()
 
 
-class Standing(NamedTuple):
+@dataclasses.dataclass(frozen=True)
+class Standing:
     """What a run's evaluations have decided so far; every checkpoint saves it."""
 
     best_screen: float = -math.inf  # the screen of the network in best.keras
@@ -513,15 +514,16 @@ def judge(was: Standing, screen: float, check: float | None, threshold: float | 
     At the threshold a screen asks for the check, over other seeds; a passed check is "solved". Before that, a
     higher screen than best.keras's makes the new best.keras; after it, only with a check at least as good."""
     at_threshold, solved_before = threshold is not None and screen >= threshold, was.solved_at is not None
-    now = was._replace(screened_at=step) if at_threshold and was.screened_at is None else was
+    now = dataclasses.replace(was, screened_at=step) if at_threshold and was.screened_at is None else was
     if check is None and (at_threshold and not solved_before or solved_before and screen > was.best_screen):
         return Verdict(now, check=True)
     if at_threshold and not solved_before and check >= threshold:
-        now = now._replace(best_screen=screen, best_check=check, best_episode=episode, solved_at=step)
+        now = dataclasses.replace(now, best_screen=screen, best_check=check, best_episode=episode, solved_at=step)
         return Verdict(now, best=True, solved=True, stop=early_stop)
     if screen > was.best_screen and (not solved_before or check >= was.best_check):
-        best_check = check if solved_before else -math.inf
-        return Verdict(now._replace(best_screen=screen, best_check=best_check, best_episode=episode), best=True)
+        best_check = check if solved_before else -math.inf  # a check that failed is no bar to the next best
+        now = dataclasses.replace(now, best_screen=screen, best_check=best_check, best_episode=episode)
+        return Verdict(now, best=True)
     return Verdict(now)
 
 
@@ -562,14 +564,22 @@ def lock(folder: Path):
     """Claim a run's folder for this command, or refuse while another holds it. Returns the open lock file."""
     try:
         handle = open(folder / ".lock", "a")  # noqa: SIM115 - held open by the run; closed by train_and_save
-        if os.name == "nt":
-            __import__("msvcrt").locking(handle.fileno(), 2, 1)  # LK_NBLCK: lock without waiting
-        else:
-            __import__("fcntl").flock(handle, 6)  # LOCK_EX | LOCK_NB: an exclusive lock, without waiting
-        return handle
     except OSError as error:
-        raise ValueError(f"{folder} is in use by another command that trains it now ({error.strerror}): wait for "
-                         "it to end, or resume into a new run with --name NAME.") from None  # fmt: skip
+        raise ValueError(f"cannot write to {folder} ({error.strerror}).") from None
+    try:
+        if os.name == "nt":
+            import msvcrt
+
+            msvcrt.locking(handle.fileno(), msvcrt.LK_NBLCK, 1)
+        else:
+            import fcntl
+
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return handle
+    except OSError:
+        handle.close()
+        raise ValueError(f"{folder} is in use by another command that trains it now: wait for it to end, or resume "
+                         "into a new run with --name NAME.") from None  # fmt: skip
 
 
 def new_run_paths(models_root, plots_root, prefix: str, settings: Settings, resumed_from=None):
@@ -598,17 +608,19 @@ def resume_paths(checkpoint: Path, settings: Settings, models_root, plots_root, 
     run, beside the source if that is at home."""
     folder, info = checkpoint.parent, read_run_file(checkpoint.parent)
     home = info.get("folder") == str(folder.resolve())
-    why = next((why for why, applies in [
-        (f"{folder} holds no run.json", not info),
-        (f"{folder} was copied or moved from {info.get('folder')}", not home),
-        (f"{checkpoint.name} is not where {folder.name} left off ({info.get('latest')})", checkpoint.name != info.get("latest")),
-        ("as asked (--name, --models-dir or --plots-dir)", name or models_root or plots_root)] if applies), None)  # fmt: skip
+    reasons = [  # for a new run: the first that applies
+        (not info, f"{folder} holds no run.json"),
+        (not home, f"{folder} was copied or moved from {info.get('folder')}"),
+        (checkpoint.name != info.get("latest"), f"{checkpoint.name} is not where {folder.name} left off"),
+        (name or models_root or plots_root, "as asked (--name, --models-dir or --plots-dir)"),
+    ]
+    why = next((why for applies, why in reasons if applies), None)
     if why is None:
         handle = lock(folder)
         if read_run_file(folder).get("latest") != checkpoint.name:  # it went on while this command started
             handle.close()
             raise ValueError(f"{folder.name} went on past {checkpoint.name}: resume {folder} for its latest.")
-        return RunPaths(folder, Path(info["plots"])), handle, f"resuming {folder.name} at {checkpoint.name}"
+        return RunPaths(folder, Path(shorter(info["plots"]))), handle, f"resuming {folder.name} at {checkpoint.name}"
     models_root = models_root or (folder.parent if home else "models")
     plots_root = plots_root or (Path(info["plots"]).parent if home else "plots")
     prefix = name or info.get("prefix") or settings.env_id
@@ -650,7 +662,7 @@ class RunLog(Bookkeeping):
 
     def state(self, run: Run) -> dict:
         """What resuming needs to carry the log on (JSON)."""
-        return {"rows": self.rows, "checkpoints": self.checkpoints, "standing": self.standing._asdict(),
+        return {"rows": self.rows, "checkpoints": self.checkpoints, "standing": dataclasses.asdict(self.standing),
                 "next_eval": self.next_eval, "last_eval_step": self.last_eval_step,
                 "wall_seconds": time.perf_counter() - self.started, "env_steps": run.env_steps}  # fmt: skip
 
@@ -660,18 +672,16 @@ class RunLog(Bookkeeping):
 
     def episodes_finished(self, run: Run, returns: np.ndarray, lengths: np.ndarray, epsilon: float) -> None:
         first, seconds = run.episodes - len(returns) + 1, time.perf_counter() - self.started
+        super().episodes_finished(run, returns, lengths, epsilon)  # the returns, as Part 1 keeps them
         for episode, episode_return, length in zip(range(first, run.episodes + 1), returns, lengths):
-            self.returns.append(float(episode_return))
             self.rows.append(self.row(run, episode=episode, **{"return": float(episode_return)}, length=int(length),
                                       epsilon=round(epsilon, 4)))  # fmt: skip
             self.scalars(run.env_steps, {"charts/episodic_return": episode_return, "charts/episodic_length": length,
                                          "charts/epsilon": epsilon, "charts/SPS": run.env_steps / seconds,
                                          "losses/td_loss": run.loss, "losses/mean_max_q": run.mean_q})  # fmt: skip
         self.bar.update(run.env_steps - self.bar.n)
-        mean20 = np.mean(self.returns[-20:])
-        self.bar.set_postfix(
-            episode=run.episodes, ret=f"{returns[-1]:.0f}", mean20=f"{mean20:.0f}", eps=f"{epsilon:.2f}"
-        )
+        mean20 = f"{np.mean(self.returns[-20:]):.0f}"
+        self.bar.set_postfix(episode=run.episodes, ret=f"{returns[-1]:.0f}", mean20=mean20, eps=f"{epsilon:.2f}")
         if run.env_steps >= self.next_eval:
             self.next_eval = (run.env_steps // self.config.eval_every + 1) * self.config.eval_every
             self.evaluate(run)
@@ -712,11 +722,8 @@ class RunLog(Bookkeeping):
             self.say(f"screen: greedy evaluation {screen:.1f} >= {self.threshold:g} {where}; checking over {of}")
         if check is not None and self.standing.solved_at is None and not verdict.solved:
             self.say(f"check over {of}: mean return {check:.1f}, training on")
-        self.standing, self.best_due, self.stop = (
-            verdict.standing,
-            self.best_due or verdict.best,
-            self.stop or verdict.stop,
-        )
+        self.standing, self.best_due = verdict.standing, self.best_due or verdict.best
+        self.stop = self.stop or verdict.stop
         if verdict.solved:
             self.say(f"solved: check over {of}: mean return {check:.1f} >= {self.threshold:g} {where}, "
                      f"{time.perf_counter() - self.started:.1f} s of training")  # fmt: skip
@@ -758,9 +765,8 @@ class RunLog(Bookkeeping):
             self.evaluate(run)  # every run that ends on its budget ends with an evaluation of its last network
         self.save(run)
         self.save_best_if_due(run)
-        atomic_write(
-            self.paths.plot, plot_rewards(self.rows, self.threshold, self.checkpoints, self.best_episode).savefig
-        )
+        figure = plot_rewards(self.rows, self.threshold, self.checkpoints, self.best_episode)
+        atomic_write(self.paths.plot, figure.savefig)
         if self.signal is None:  # the run reached its end: the bar ends full
             self.bar.total = self.bar.n
 
@@ -800,7 +806,7 @@ def train_and_save(config: Settings, models_dir=None, plots_dir=None, resume=Non
         paths, handle, note = resume_paths(Path(resume), config, models_dir, plots_dir, name)
         saved, standing = record["log"], record["log"]["standing"]
         if not note.startswith("resuming"):  # a new run: its best.keras and its checkpoints start afresh
-            fresh = Standing(screened_at=standing["screened_at"], solved_at=standing["solved_at"])._asdict()
+            fresh = dataclasses.asdict(Standing(screened_at=standing["screened_at"], solved_at=standing["solved_at"]))
             saved = saved | {"checkpoints": [], "standing": fresh}
     log = RunLog(config, paths, progress, bool(tensorboard), saved)
     log.last_checkpoint = resume and Path(resume)  # until this run saves one of its own
@@ -818,12 +824,8 @@ def train_and_save(config: Settings, models_dir=None, plots_dir=None, resume=Non
         train(run, log)
         for s in STOP_SIGNALS:
             signal.signal(s, signal.SIG_IGN)  # the saves that follow finish, whatever comes
-        if (
-            run.env_steps >= config.total_steps
-            or run.episodes >= config.episodes
-            or config.early_stop
-            and log.solved_step
-        ):
+        ended = run.env_steps >= config.total_steps or run.episodes >= config.episodes
+        if ended or config.early_stop and log.solved_step:
             log.signal = None  # a signal after the last step: the run had ended, and it finishes as usual
         log.finish(run)
         run.envs.close()
@@ -865,9 +867,11 @@ def atomic_write(path: Path, write) -> None:
     try:
         write(str(tmp))
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as error:
         with contextlib.suppress(OSError):
             tmp.unlink(missing_ok=True)
+        if isinstance(error, OSError):  # it names the file being written, not its temporary name
+            raise OSError(error.errno, error.strerror, str(path)) from None
         raise
 
 
@@ -887,7 +891,8 @@ def save_checkpoint(path: Path, run: Run, log_state: dict, tensorboard: bool) ->
     # and their episodes restart on resume), its random stream, and the return and length so far.
     episodes = [{"state": env.unwrapped.state.tolist(), "rng": env.unwrapped.np_random.bit_generator.state,
                  "return": float(run.envs.episode_returns[i]), "length": int(run.envs.episode_lengths[i])}
-                for i, env in enumerate(envs) if isinstance(getattr(env.unwrapped, "state", None), np.ndarray)]  # fmt: skip
+                for i, env in enumerate(envs)
+                if isinstance(getattr(env.unwrapped, "state", None), np.ndarray)]  # fmt: skip
     record = {"config": dataclasses.asdict(run.config), "tensorboard": tensorboard, "env_steps": run.env_steps,
               "episodes": run.episodes, "loss": run.loss, "mean_q": run.mean_q, "log": log_state,
               "exploration_rng": run.rng.bit_generator.state, "replay_rng": memory.rng.bit_generator.state,
@@ -1119,8 +1124,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "latest checkpoint, which goes on in the run's own folders. From any other checkpoint, or "
                         "with --name/--models-dir/--plots-dir, it is a new run. Its saved settings apply, flags "
                         "given override them")  # fmt: skip
-    t.add_argument("--tensorboard", action=argparse.BooleanOptionalAction,
-                   help="also write TensorBoard scalars into the run's plots folder (tensorboard --logdir plots)")  # fmt: skip
+    t.add_argument(
+        "--tensorboard",
+        action=argparse.BooleanOptionalAction,
+        help="also write TensorBoard scalars into the run's plots folder (see: tensorboard --logdir plots)",
+    )
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     docs, defaults = field_docs(Settings), Settings()
     for f in dataclasses.fields(Settings):
@@ -1128,8 +1136,8 @@ def build_parser() -> argparse.ArgumentParser:
         kind = {"type": {"int": int, "float": float, "str": str}.get(f.type)}  # a bool: --x and --no-x
         kind = {"action": argparse.BooleanOptionalAction} if f.type == "bool" else kind
         kind = {"type": int, "nargs": "*", "metavar": "N"} if f.name == "hidden_units" else kind  # none: a linear Q
-        t.add_argument(*names, **kind, dest=f.name,
-                       help=f"{docs[f.name].rstrip('.')} (default: {getattr(defaults, f.name)})".replace("%", "%%"))  # fmt: skip
+        help_text = f"{docs[f.name].rstrip('.')} (default: {getattr(defaults, f.name)})".replace("%", "%%")
+        t.add_argument(*names, **kind, dest=f.name, help=help_text)
 
     p = commands.add_parser("play", help="replay a checkpoint with its greedy policy (headless, or --human)")
     p.add_argument("checkpoint", nargs="?", help="a .keras file, e.g. models/cartpole_dqn.keras, or a run's folder")
@@ -1152,19 +1160,22 @@ def config_from_args(args) -> Settings:
         saved = read_state(args.resume)[1]["config"]
         base = Settings(**saved | {"hidden_units": tuple(saved["hidden_units"])})
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings) if getattr(args, f.name) is not None}
-    return dataclasses.replace(
-        base, **given | ({"hidden_units": tuple(args.hidden_units)} if args.hidden_units else {})
-    )
+    if args.hidden_units is not None:  # none at all: a linear Q
+        given["hidden_units"] = tuple(args.hidden_units)
+    return dataclasses.replace(base, **given)
 
 
-def command_line(interpreter: str, *words) -> str:
-    """A command to paste: the interpreter as this command ran (relative to this folder where that is shorter) and
-    the script as it was typed, quoted for the shell of this system (cmd.exe's rules on Windows)."""
+def shorter(path) -> str:
+    """`path` relative to this folder where that is shorter (and still names a folder), else as it is."""
     with contextlib.suppress(ValueError):  # on Windows, a path on another drive has no relative form
-        relative = os.path.relpath(interpreter)
-        interpreter = relative if len(relative) < len(interpreter) and os.sep in relative else interpreter
-    words = [interpreter, *map(str, words)]
-    return subprocess.list2cmdline(words) if os.name == "nt" else shlex.join(words)
+        relative = os.path.relpath(path)
+        return relative if len(relative) < len(str(path)) and os.sep in relative else str(path)
+    return str(path)
+
+
+def command_line(*words) -> str:
+    """A command to paste, quoted for the shell of this system (cmd.exe's rules on Windows)."""
+    return subprocess.list2cmdline(map(str, words)) if os.name == "nt" else shlex.join(map(str, words))
 
 
 def load_tensorflow() -> None:
@@ -1219,7 +1230,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:  # Ctrl-C while playing or starting up: nothing to save
         return 130
-    again = f"continue with: {command_line(sys.executable, sys.argv[0], 'train', '--resume', log.last_checkpoint)}"
+    # The command that resumes: the interpreter (relative where shorter) and the script as this command ran them.
+    resume = command_line(shorter(sys.executable), sys.argv[0], "train", "--resume", log.last_checkpoint)
+    again = f"continue with: {resume}"
     if log.save_error is not None:
         print(f"error: could not write {log.save_error.filename} ({log.save_error.strerror}); the run's last good "
               f"checkpoint is {log.last_checkpoint}", file=sys.stderr)  # fmt: skip

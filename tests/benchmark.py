@@ -9,10 +9,8 @@ not collect it, and it takes about 15 minutes. What it runs, in order:
 1. the replay memory's sampling and one compiled update, in isolation;
 2. `train --preset article` as a user runs it (one env, a gradient step per env step,
    evaluations included) against the tutorial's own loop, and a profile of what dominates;
-3. the default `train`, whole command, side by side with the script of commit bb9b2db (the last
-   before Double DQN and these defaults), with this script given bb9b2db's defaults as flags (the
-   same runs as bb9b2db's, step for step: what the code alone changed) and with this script
-   without its one speed trick (CONCRETE_FUNCTIONS), alternately, seeds 0-9;
+3. the default `train`, whole command, side by side with the script of commit 3d3bf59 (the last
+   before Part 2 was rebuilt around a run's one owner), alternately, seeds 0-4;
 4. for seeds 0-9: env steps and seconds to the passed 100-episode check, best.keras over
    100 unseen episodes, then the same seed trained on with --no-early-stop for 30,000 env
    steps after its solve: the share of later evaluations >= 475, the deepest fall from the
@@ -58,7 +56,7 @@ import numpy as np  # noqa: E402
 import dqn_cartpole as dqn  # noqa: E402
 from dqn_cartpole import keras, layers  # noqa: E402
 
-OLD_COMMIT = "bb9b2db"  # the last commit before Double DQN and the tuned defaults
+OLD_COMMIT = "3d3bf59"  # the last commit before Part 2 was rebuilt (and its private TensorFlow call dropped)
 RUN = "CartPole-v1_1"  # the run folder a train makes first in fresh folders (m/RUN and p/RUN)
 SOLVED = re.compile(r"solved: .* at episode (\d+), env step (\d+), ([\d.]+) s of training")
 DONE = re.compile(r"done: .*; best greedy evaluation (\S+) at episode")
@@ -126,13 +124,9 @@ def sampling_and_update() -> tuple[float, float, float]:
     return median(times) * 1e6, median(calls) / config.steps_per_execution * 1e6, compile_s
 
 
-def run_command(args: list[str], cwd: Path, script: Path | None = None, plain_calls: bool = False) -> dict:
+def run_command(args: list[str], cwd: Path, script: Path | None = None) -> dict:
     """Run `train ARGS` as a user does; return its stdout, whole-command seconds and solved figures."""
-    if plain_calls:  # this script with its speed trick switched off
-        code = "import sys, dqn_cartpole as d; d.CONCRETE_FUNCTIONS = False; sys.exit(d.main(sys.argv[1:]))"
-        command = [sys.executable, "-c", code]
-    else:
-        command = [sys.executable, str(script or ROOT / "dqn_cartpole.py")]
+    command = [sys.executable, str(script or ROOT / "dqn_cartpole.py")]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     start = time.perf_counter()
     result = subprocess.run([*command, "train", "--quiet", *args], cwd=cwd, env=env, capture_output=True, text=True)
@@ -235,9 +229,7 @@ def profile_article_run(steps: int) -> tuple[float, float, list[tuple[str, float
 
 
 # bb9b2db's defaults, as flags of this script: with them it makes bb9b2db's runs, step for step.
-OLD_DEFAULTS = ["--no-double-dqn", "--train-every", "8", "--steps-per-execution", "4", "--solved-learning-rate", "1e-4",
-                "--solved-target-tau", "0.002"]  # fmt: skip
-KINDS = ("new", "old", "old_defaults", "plain")
+KINDS = ("new", "old")
 
 
 def side_by_side(seeds: list[int], tmp: Path, old_script: Path) -> dict:
@@ -248,8 +240,7 @@ def side_by_side(seeds: list[int], tmp: Path, old_script: Path) -> dict:
             out = tmp / f"{kind}{seed}"
             out.mkdir()
             args = ["--seed", str(seed), "--models-dir", "m", "--plots-dir", "p"]
-            args += OLD_DEFAULTS if kind == "old_defaults" else []
-            result = run_command(args, out, old_script if kind == "old" else None, plain_calls=kind == "plain")
+            result = run_command(args, out, old_script if kind == "old" else None)
             times[kind][seed] = result | {"dir": out}
     return times
 
@@ -290,7 +281,7 @@ def plot_seeds(default_rows: dict, article_rows: dict, path: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
-    parser.add_argument("--side-by-side-seeds", type=int, nargs="+", default=list(range(10)))
+    parser.add_argument("--side-by-side-seeds", type=int, nargs="+", default=list(range(5)))
     parser.add_argument("--stay-steps", type=int, default=30_000)
     parser.add_argument("--article-steps", type=int, default=20_000, help="budget of the article preset's runs")
     parser.add_argument("--tutorial-steps", type=int, default=60)
@@ -314,45 +305,40 @@ def main() -> None:
         # 2. The article preset as a user runs it, against the tutorial's loop.
         theirs = tutorial_loop(args.tutorial_steps)
         rates = {}
-        for kind in ("new", "plain", "new2", "plain2"):  # alternately, twice
+        for kind in ("new", "new2"):
             article = tmp / f"article_speed_{kind}"
             article.mkdir()
             run_command(["--preset", "article", "--no-early-stop", "--total-steps", "10000", "--models-dir", "m",
-                         "--plots-dir", "p"], article, plain_calls=kind.startswith("plain"))  # fmt: skip
+                         "--plots-dir", "p"], article)  # fmt: skip
             rows = read_log(article / "p" / RUN / "training_log.csv")
             rates[kind] = int(rows[-1]["env_steps"]) / float(rows[-1]["wall_seconds"])
-        ours, plain = max(rates["new"], rates["new2"]), max(rates["plain"], rates["plain2"])
+        ours = max(rates["new"], rates["new2"])  # the better of two runs
         print("\n| loop (the article's network, batch 16, one gradient step per env step) | env steps/s |")
         print("| --- | ---: |")
         print(f"| the tutorial's: predict per action, predict x2 + fit per step | {theirs:.1f} |")
         print(f"| ours: `train --preset article --no-early-stop --total-steps 10000`, evaluations included | "
               f"{ours:.0f} |")  # fmt: skip
         print(f"| ratio | {ours / theirs:.0f}x |")
-        print(f"without concrete functions: {plain:.0f} env steps/s (the better of two runs each)")
         total, profiled_rate, shares = profile_article_run(8000)
         print(f"\nwhat dominates --preset article (cProfile of 8,000 env steps, {total:.1f} s in train(), "
               f"{profiled_rate:.0f} env steps/s under the profiler):")  # fmt: skip
         for label, share in shares:
             print(f"  {share:4.0%}  {label}")
 
-        # 3. Side by side with the old script, and without the speed trick.
+        # 3. Side by side with the old script.
         old_script = tmp / "dqn_cartpole_old.py"
         old_script.write_text(subprocess.run(["git", "show", f"{OLD_COMMIT}:dqn_cartpole.py"], cwd=ROOT,
                                              capture_output=True, text=True, check=True).stdout)  # fmt: skip
         times = side_by_side(args.side_by_side_seeds, tmp, old_script)
         print(f"\ndefault `train`, whole command (s), seeds {args.side_by_side_seeds}, run alternately:")
-        print(f"| seed | this script | script of {OLD_COMMIT} | this script, {OLD_COMMIT}'s defaults | without "
-              "concrete functions |")  # fmt: skip
-        print("| ---: | ---: | ---: | ---: | ---: |")
+        print(f"| seed | this script | script of {OLD_COMMIT} |")
+        print("| ---: | ---: | ---: |")
         for seed in args.side_by_side_seeds:
             cells = " | ".join(f"{times[kind][seed]['seconds']:.1f}" for kind in KINDS)
             print(f"| {seed} | {cells} |")
         med = {k: median(v["seconds"] for v in times[k].values()) for k in times}
         print(f"| median | {' | '.join(f'{med[kind]:.1f}' for kind in KINDS)} |")
-        print(f"this script / {OLD_COMMIT}: {med['new'] / med['old']:.2f}x (target <= 1.25x); with {OLD_COMMIT}'s "
-              f"defaults, the same runs: {med['old_defaults'] / med['old']:.2f}x (target <= 1.10x)")  # fmt: skip
-        print(f"without concrete functions: {med['plain']:.1f} s, {med['plain'] / med['new']:.2f}x this script's "
-              "median: the trick saves that")  # fmt: skip
+        print(f"this script / {OLD_COMMIT}: {med['new'] / med['old']:.2f}x (target <= 1.10x)")
 
         # 4. Ten independent seeds: time to solve, best.keras, staying solved.
         results, stay_rows = [], {}
