@@ -685,10 +685,11 @@ class RunLog(Bookkeeping):
         if run.env_steps >= self.next_eval:
             self.next_eval = (run.env_steps // self.config.eval_every + 1) * self.config.eval_every
             self.evaluate(run)
-        # Saved last, once this step's bookkeeping is done, so that a checkpoint resumes exactly from here.
+        # Saved last, once this step's bookkeeping is done, so that a checkpoint resumes exactly from here; best.keras
+        # first: were the command killed between the two, the resume would repeat this step and save it again.
+        self.save_best_if_due(run)
         if (first - 1) // self.config.checkpoint_every != run.episodes // self.config.checkpoint_every:
             self.save(run)
-        self.save_best_if_due(run)
 
     def row(self, run: Run, **fields) -> dict:
         """A CSV row at this env step; one holding only an evaluation leaves the episode's fields empty."""
@@ -763,8 +764,8 @@ class RunLog(Bookkeeping):
         """After the loop: an evaluation if the run ended on its budget, the last checkpoint, CSV, plot."""
         if self.signal is None and self.last_eval_step != run.env_steps:
             self.evaluate(run)  # every run that ends on its budget ends with an evaluation of its last network
-        self.save(run)
         self.save_best_if_due(run)
+        self.save(run)
         figure = plot_rewards(self.rows, self.threshold, self.checkpoints, self.best_episode)
         atomic_write(self.paths.plot, figure.savefig)
         if self.signal is None:  # the run reached its end: the bar ends full
