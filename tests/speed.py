@@ -10,8 +10,8 @@ machine's drift hits both sides alike:
 
 1. peers: Stable-Baselines3's DQN with the rl-baselines3-zoo's tuned CartPole-v1 settings against the default
    `train`, seeds 0-9, the same definition of solved on both sides: a greedy 10-episode screen every 1,000 env
-   steps, and at a screen >= 475 a greedy 100-episode check on other env seeds (ours: env_seeds' "screen" and
-   "check" seeds of the run seed, on both sides), solved when the check is >= 475. Time to a solved agent is
+   steps, and at a screen >= 475 a greedy 100-episode check on other env seeds (the blocks of eval_seed's
+   "screen" and "check" seeds of the run seed, on both sides), solved when the check is >= 475. Time to a solved agent is
    from building the agent to the passed check, evaluations excluded on both sides (and imports). SB3 runs in
    a venv of its own, never in requirements.txt; without it this part says how to make it:
 
@@ -103,7 +103,7 @@ def ours_worker(seed: int) -> dict:
     import dqn_cartpole as dqn
 
     spent = {"eval": 0.0, "solved_at": None}
-    greedy_mean, pass_check = dqn.RunLog.greedy_mean, dqn.RunLog.pass_check
+    greedy_mean, judge = dqn.RunLog.greedy_mean, dqn.judge
 
     def timed_greedy_mean(log, *args):
         start = time.perf_counter()
@@ -112,11 +112,13 @@ def ours_worker(seed: int) -> dict:
         finally:
             spent["eval"] += time.perf_counter() - start
 
-    def timed_pass_check(log, run, *args):
-        spent["solved_at"] = (run.env_steps, time.perf_counter() - started - spent["eval"])
-        return pass_check(log, run, *args)
+    def timed_judge(was, screen, check, threshold, step, *args):
+        verdict = judge(was, screen, check, threshold, step, *args)
+        if verdict.solved:
+            spent["solved_at"] = (step, time.perf_counter() - started - spent["eval"])
+        return verdict
 
-    dqn.RunLog.greedy_mean, dqn.RunLog.pass_check = timed_greedy_mean, timed_pass_check
+    dqn.RunLog.greedy_mean, dqn.judge = timed_greedy_mean, timed_judge
     with tempfile.TemporaryDirectory() as tmp:
         started = time.perf_counter()
         dqn.train_and_save(dqn.Settings(seed=seed), Path(tmp) / "m", Path(tmp) / "p", progress=False)
@@ -207,11 +209,13 @@ def peers(seeds: list[int], budget: int) -> None:
               'torch==2.13.0 stable-baselines3 "gymnasium[classic-control]==1.4.0"')  # fmt: skip
         return
     sys.path.insert(0, str(ROOT))
-    from dqn_cartpole import env_seeds  # the seeds both sides screen and check on
+    from dqn_cartpole import eval_seed  # SB3's screens and checks start from the seeds of the same blocks as ours
 
     results = {"sb3": {}, "ours": {}}
     for seed in seeds:
-        evaluation = [json.dumps(env_seeds(seed, "screen", 10)), json.dumps(env_seeds(seed, "check", 100))]
+        evaluation = [
+            json.dumps([eval_seed(seed, use) + i for i in range(n)]) for use, n in (("screen", 10), ("check", 100))
+        ]
         results["sb3"][seed] = run_json([str(PEERS_PYTHON), __file__, "--worker", "sb3", "--seed", str(seed),
                                          "--budget", str(budget), *evaluation])  # fmt: skip
         results["ours"][seed] = run_json([sys.executable, __file__, "--worker", "ours", "--seed", str(seed)])
