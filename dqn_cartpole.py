@@ -585,6 +585,10 @@ def lock(folder: Path):
 def new_run_paths(models_root, plots_root, prefix: str, settings: Settings, resumed_from=None):
     """Claim the next free PREFIX_N, a run of its own whatever else is there: its paths and its lock."""
     roots, pattern = [Path(models_root), Path(plots_root)], re.compile(re.escape(prefix) + r"_(\d+)")
+    for root in roots:  # a root that is a file, or lies inside one, is refused before any folder is made
+        found = next(folder for folder in (root.absolute(), *root.absolute().parents) if folder.exists())
+        if not found.is_dir():
+            raise ValueError(f"cannot make the run's folders in {root}: {found} is a file, not a folder.")
     taken = [int(m[1]) for root in roots if root.is_dir() for p in root.iterdir() if (m := pattern.fullmatch(p.name))]
     try:
         for number in itertools.count(max(taken, default=0) + 1):
@@ -616,11 +620,15 @@ def resume_paths(checkpoint: Path, settings: Settings, models_root, plots_root, 
     ]
     why = next((why for applies, why in reasons if applies), None)
     if why is None:
-        handle = lock(folder)
-        if read_run_file(folder).get("latest") != checkpoint.name:  # it went on while this command started
+        handle, paths = lock(folder), RunPaths(folder, Path(shorter(info["plots"])))
+        with contextlib.suppress(OSError):
+            paths.plots_dir.mkdir(parents=True, exist_ok=True)  # made again where it was deleted
+        went_on = read_run_file(folder).get("latest") != checkpoint.name  # while this command started
+        if went_on or not paths.plots_dir.is_dir():
             handle.close()
-            raise ValueError(f"{folder.name} went on past {checkpoint.name}: resume {folder} for its latest.")
-        return RunPaths(folder, Path(shorter(info["plots"]))), handle, f"resuming {folder.name} at {checkpoint.name}"
+            why = f"{folder.name} went on past {checkpoint.name}: resume {folder} for its latest"
+            raise ValueError(f"{why}." if went_on else f"cannot make the run's plots folder {paths.plots_dir}.")
+        return paths, handle, f"resuming {folder.name} at {checkpoint.name}"
     models_root = models_root or (folder.parent if home else "models")
     plots_root = plots_root or (Path(info["plots"]).parent if home else "plots")
     prefix = name or info.get("prefix") or settings.env_id
@@ -796,6 +804,7 @@ def train_and_save(config: Settings, models_dir=None, plots_dir=None, resume=Non
         raise ValueError(f"--name {name!r} must be 1-80 letters, digits, '.', '_' or '-', the first a letter or digit.")
     arrays, record = read_state(Path(resume)) if resume else ({}, None)
     if record is not None:
+        arrays["q_network"] = load_q_network(Path(resume)).get_weights()  # a damaged model is refused here, too
         check_resume(config, record, Path(resume))
         tensorboard = record["tensorboard"] if tensorboard is None else tensorboard
     if tensorboard and importlib.util.find_spec("tensorboard") is None:
@@ -925,7 +934,7 @@ def resume_run(run: Run, log: RunLog, checkpoint: Path, arrays: dict[str, np.nda
     """Load a checkpoint (checked by check_resume) into a fresh run: every weight, counter and random stream."""
     agent, config, envs, snapshot = run.agent, run.config, run.envs.unwrapped.envs, record["envs"]
     try:
-        agent.q_network.set_weights(load_q_network(checkpoint).get_weights())
+        agent.q_network.set_weights(arrays["q_network"])
         agent.target_network.set_weights([arrays[f"target_{i}"] for i in range(len(agent.target_network.weights))])
         for i, variable in enumerate(agent.optimizer.variables):
             if variable is not agent.optimizer.learning_rate:  # the settings' rate (slow_down, below)

@@ -40,14 +40,14 @@ def check_files(folder: Path, stdout: str) -> str | None:
         episodes = sum(row["episode"] != "" for row in rows)
         last = folder / "m" / RUN / f"episode_{episodes:04d}.keras"
     dqn.load_q_network(last)
-    record = dqn.load_state(last)[1]
-    saved = len(record["log"]["rows"]) + len(record["log"]["final_rows"])
+    record = dqn.read_state(last)[1]
+    saved = len(record["log"]["rows"])
     if saved != len(rows):
         return f"{last.name} holds {saved} rows, the CSV {len(rows)}"
     if not (folder / "p" / RUN / "rewards.png").stat().st_size:
         return "empty plot"
-    if list(folder.rglob(".*")):
-        return f"temporary files left: {list(folder.rglob('.*'))}"
+    if [p for p in folder.rglob(".*") if p.name != ".lock"]:  # .lock: the run's lock file, kept
+        return f"temporary files left: {[p for p in folder.rglob('.*') if p.name != '.lock']}"
     return None
 
 

@@ -11,9 +11,9 @@ machine's drift hits both sides alike:
 1. peers: Stable-Baselines3's DQN with the rl-baselines3-zoo's tuned CartPole-v1 settings against the default
    `train`, seeds 0-9, the same definition of solved on both sides: a greedy 10-episode screen every 1,000 env
    steps, and at a screen >= 475 a greedy 100-episode check on other env seeds (the blocks of eval_seed's
-   "screen" and "check" seeds of the run seed, on both sides), solved when the check is >= 475. Time to a solved agent is
-   from building the agent to the passed check, evaluations excluded on both sides (and imports). SB3 runs in
-   a venv of its own, never in requirements.txt; without it this part says how to make it:
+   "screen" and "check" seeds of the run seed, on both sides), solved when the check is >= 475. Time to a
+   solved agent is from building the agent to the passed check, evaluations excluded on both sides (and
+   imports). SB3 runs in a venv of its own, never in requirements.txt; without it this part says how to make it:
 
        python3 -m venv ~/.cache/peers-venv
        ~/.cache/peers-venv/bin/pip install torch==2.13.0 stable-baselines3 "gymnasium[classic-control]==1.4.0"

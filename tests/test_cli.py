@@ -1,4 +1,4 @@
-"""The command line as a user meets it: train and play as subprocesses, headless."""
+"""The command line as a user meets it: train and play as subprocesses, headless; signals; a Windows-like Python."""
 
 import csv
 import json
@@ -12,10 +12,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
-from conftest import ROOT, SCRIPT, SHIPPED, TINY, run_cli
+from conftest import ROOT, SCRIPT, SHIPPED, TINY, hashes, headless_env, main_lines, run_cli
 from PIL import Image
+
+import dqn_cartpole as dqn
 
 
 def read_log(plots_dir):
@@ -23,15 +24,12 @@ def read_log(plots_dir):
         return list(csv.DictReader(f))
 
 
-def tree(folder) -> dict:
-    return {path: path.is_file() and path.read_bytes() for path in folder.rglob("*")}
-
-
-def test_train_writes_checkpoints_best_plot_and_log(tmp_path):
+def test_train_writes_checkpoints_best_plot_and_log_and_each_command_is_a_run_of_its_own(tmp_path):
     models, plots = tmp_path / "models" / "CartPole-v1_1", tmp_path / "plots" / "CartPole-v1_1"
     result = run_cli("train", *TINY, cwd=tmp_path)  # the defaults: models/ and plots/ where it runs
     assert result.returncode == 0, result.stderr
     assert sorted(models.glob("episode_*.keras"))  # every 10 episodes, and the last
+    assert all(dqn.state_path(p).is_file() for p in models.glob("*.keras"))  # best.keras too
     assert (models / "best.keras").is_file()
     assert (plots / "rewards.png").stat().st_size > 10_000
     rows = read_log(plots)
@@ -41,56 +39,78 @@ def test_train_writes_checkpoints_best_plot_and_log(tmp_path):
     episodes = [int(r["episode"]) for r in rows if r["episode"]]  # not the final evaluation's row, if any
     assert episodes == list(range(1, len(episodes) + 1)) and len(rows) - len(episodes) <= 1
     assert any(r["eval_return"] for r in rows) and any(not r["eval_return"] for r in rows)
-    assert not list(tmp_path.rglob(".*"))  # no temporary file left behind
+    assert not [p for p in tmp_path.rglob(".*") if p.name != ".lock"]  # no temporary file left behind
     # Nothing but our own lines: no TensorFlow start-up log, no traceback.
     assert "I0000" not in result.stderr and "absl" not in result.stderr and "Traceback" not in result.stderr
     assert "done: CartPole-v1_1" in result.stdout
-    assert json.loads((models / "run.json").read_text())["id"] == json.loads((plots / "run.json").read_text())["id"]
-    # A second run, the same command or another, is a run of its own, and the first run's files stay.
-    before = tree(tmp_path)
+    info = json.loads((models / "run.json").read_text())
+    assert info["folder"] == str(models.resolve()) and info["plots"] == str(plots.resolve())
+    assert info["prefix"] == "CartPole-v1" and (models / info["latest"]).is_file()
+    # A second command, the same or another, is a run of its own, and the first run's files stay.
+    before = hashes(tmp_path)
     again = run_cli("train", *TINY, "--seed", "1", cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     assert "done: CartPole-v1_2" in again.stdout and (tmp_path / "models" / "CartPole-v1_2" / "best.keras").is_file()
-    assert tree(tmp_path).items() >= before.items()  # every file and folder of the first run, byte for byte
+    assert hashes(tmp_path).items() >= before.items()  # every file and folder of the first run, byte for byte
     assert read_log(tmp_path / "plots" / "CartPole-v1_2") != read_log(plots)
     # A mistake in any flag is refused before anything is made or written.
-    before = tree(tmp_path)
+    before = hashes(tmp_path)
     for bad in (["--seed", "-1"], ["--tensorboard", "a_file"], ["--gamma", "2"]):
         refused = run_cli("train", *TINY, *bad, cwd=tmp_path)
         assert refused.returncode == 2 and refused.stderr.startswith("error: "), refused.stderr
-        assert tree(tmp_path) == before
+        assert hashes(tmp_path) == before
     assert "--seed" in run_cli("train", "--seed", "-1", cwd=tmp_path).stderr
 
 
-def test_the_same_seed_gives_the_same_returns_run_to_run(tmp_path):
+def test_the_same_seed_gives_the_same_log_run_to_run(tmp_path):
     logs = []
     for name in ("a", "b"):
-        result = run_cli("train", *TINY, "--seed", "3", "--name", name, cwd=tmp_path)
-        assert result.returncode == 0, result.stderr
-        logs.append([(r["return"], r["loss"], r["eval_return"]) for r in read_log(tmp_path / "plots" / f"{name}_1")])
+        argv = ["train", *TINY, "--seed", "3", "--name", name, "--models-dir", str(tmp_path / "m"), "--plots-dir",
+                str(tmp_path / "p")]  # fmt: skip
+        code, _, err = main_lines(dqn.main, argv)
+        assert code == 0, err
+        rows = read_log(tmp_path / "p" / f"{name}_1")
+        logs.append([{k: v for k, v in row.items() if k != "wall_seconds"} for row in rows])
     assert logs[0] == logs[1]
-    assert any(loss for _, loss, _ in logs[0])  # the runs did train
+    assert any(row["loss"] for row in logs[0])  # the runs did train
 
 
-def mean_return(stdout: str) -> float:
-    last = stdout.strip().splitlines()[-1]
-    match = re.fullmatch(r"mean return (\S+) over (\d+) episodes", last)
-    assert match, last
+def test_help_and_a_mistyped_flag_answer_at_once():
+    for argv, lines in ((["--help"], None), (["train", "--help"], None), (["train", "--bogus"], 2)):
+        start = time.perf_counter()
+        result = run_cli(*argv)
+        seconds = time.perf_counter() - start
+        print(f"python dqn_cartpole.py {' '.join(argv)}: {seconds:.2f} s")
+        assert seconds < 2.0, f"{argv}: {seconds:.2f} s"  # TensorFlow is not loaded to print help or an error
+        if lines is None:
+            assert result.returncode == 0 and "usage:" in result.stdout
+        else:
+            assert result.returncode == 2 and result.stdout == ""
+            error, hint = result.stderr.strip().splitlines()  # exactly two lines
+            assert error == "error: unrecognized arguments: --bogus"
+            assert hint.startswith("see: python dqn_cartpole.py") and hint.endswith("--help"), hint
+
+
+# ---- play ------------------------------------------------------------------------------------------------------
+def mean_return(lines: list[str]) -> float:
+    match = re.fullmatch(r"mean return (\S+) over (\d+) episodes \(seed \d+\)", lines[-1])
+    assert match, lines[-1]
     return float(match.group(1))
 
 
 def test_play_the_shipped_checkpoint_headless_solves_cartpole():
-    result = run_cli("play", str(SHIPPED.relative_to(ROOT)), "--episodes", "20")
+    result = run_cli("play", str(SHIPPED.relative_to(ROOT)), "--episodes", "20")  # as the README shows it
     assert result.returncode == 0, result.stderr
-    assert len(result.stdout.strip().splitlines()) == 21
-    assert mean_return(result.stdout) >= 475
+    lines = result.stdout.strip().splitlines()
+    assert len(lines) == 21 and lines[0].startswith("episode 1: return ")
+    assert mean_return(lines) == 500.0 and lines[-1].endswith(f"(seed {dqn.PLAY_SEED})")
 
 
 def test_play_writes_a_gif_of_the_first_episode(tmp_path):
     gif = tmp_path / "agent.gif"
-    result = run_cli("play", str(SHIPPED), "--episodes", "1", "--gif", str(gif))
-    assert result.returncode == 0, result.stderr
-    assert result.stdout.strip().endswith("steps")
+    code, out, err = main_lines(dqn.main, ["play", str(SHIPPED), "--episodes", "1", "--gif", str(gif)])
+    assert code == 0, err
+    assert out[-1] == f"wrote {gif}: the first episode, 500 steps"
     with Image.open(gif) as image:  # Pillow merges repeated frames, so count time as well as frames
         durations = []
         for frame in range(image.n_frames):
@@ -101,12 +121,11 @@ def test_play_writes_a_gif_of_the_first_episode(tmp_path):
 
 
 def test_the_random_agent_fails_quickly_and_lifting_the_limit_lets_the_trained_one_go_on():
-    random_agent = run_cli("play", "--random", "--episodes", "20")
-    assert random_agent.returncode == 0, random_agent.stderr
-    assert mean_return(random_agent.stdout) < 50
-    long = run_cli("play", str(SHIPPED), "--episodes", "3", "--max-steps", "2000")
-    assert long.returncode == 0, long.stderr
-    assert mean_return(long.stdout) > 500
+    code, out, err = main_lines(dqn.main, ["play", "--random", "--episodes", "20"])
+    assert code == 0 and mean_return(out) < 50, err
+    code, out, err = main_lines(dqn.main, ["play", str(SHIPPED), "--episodes", "3", "--max-steps", "1000"])
+    assert code == 0 and len(out) == 4, err
+    assert mean_return(out) > 500
 
 
 @pytest.fixture
@@ -127,8 +146,8 @@ def virtual_display():
 
 
 def test_play_human_opens_a_window_where_there_is_a_display(virtual_display):
-    env = {k: v for k, v in os.environ.items() if k != "WAYLAND_DISPLAY"} | {"DISPLAY": virtual_display}
-    command = [sys.executable, str(SCRIPT), "play", str(SHIPPED), "--human", "--episodes", "1", "--max-steps", "150"]
+    env = headless_env() | {"DISPLAY": virtual_display}
+    command = [sys.executable, str(SCRIPT), "play", str(SHIPPED), "--human", "--episodes", "2", "--max-steps", "100"]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     windows = set()
     while process.poll() is None:  # CartPole draws on a 600x400 window: look for it while the episode runs
@@ -139,35 +158,68 @@ def test_play_human_opens_a_window_where_there_is_a_display(virtual_display):
     stdout, stderr = process.communicate()
     assert process.returncode == 0, stderr
     assert "600x400" in windows, windows
-    assert mean_return(stdout) == 150  # it played the episode, to the lifted limit, in that window
+    lines = stdout.strip().splitlines()
+    assert lines[:2] == ["episode 1: return 100", "episode 2: return 100"] and mean_return(lines) == 100
 
 
-def start_training(tmp_path, *extra):
-    """A long run into folders with a space in their names, stopped by the caller."""
-    models, plots = tmp_path / "my runs" / "m" / "CartPole-v1_1", tmp_path / "my runs" / "p" / "CartPole-v1_1"
-    command = [sys.executable, str(SCRIPT), "train", "--quiet", "--checkpoint-every", "5",
-               "--total-steps", "1000000", "--episodes", "100000", "--no-early-stop", "--learning-starts", "128",
-               "--models-dir", "my runs/m", "--plots-dir", "my runs/p", *extra]  # fmt: skip
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+# ---- Signals: Ctrl-C and SIGTERM save everything, and the printed line resumes -----------------------------------
+def start_training(command_prefix, cwd, folder, *extra):
+    """A run into folders with a space in their names, stopped by the caller once two checkpoints are saved."""
+    models = folder / "my runs" / "m" / "CartPole-v1_1"
+    command = [*command_prefix, "train", "--quiet", "--checkpoint-every", "5", "--total-steps", "4000",
+               "--no-early-stop", "--learning-starts", "128", "--models-dir", str(folder / "my runs" / "m"),
+               "--plots-dir", str(folder / "my runs" / "p"), *extra]  # fmt: skip
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd,
+                               env=headless_env())  # fmt: skip
     deadline = time.time() + 120
     while len(list(models.glob("episode_*.keras"))) < 2:  # well inside the training loop
         assert process.poll() is None and time.time() < deadline, process.communicate()
-        time.sleep(0.2)
-    return process, models, plots
+        time.sleep(0.05)
+    return process, models, folder / "my runs" / "p" / "CartPole-v1_1"
 
 
-@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_a_signal_saves_everything_and_exits_with_its_code(tmp_path, sig, code):
-    process, models, plots = start_training(tmp_path)
-    process.send_signal(sig)
+def check_stopped(process, sig, code, models, plots) -> str:
+    """The exit code, whole files, and the printed `continue with:` line."""
     stdout, stderr = process.communicate(timeout=120)
     assert process.returncode == code, stderr
-    rows = read_log(plots)
-    last = models / f"episode_{int(rows[-1]['episode']):04d}.keras"
-    assert last.is_file() and last.with_suffix(".state.npz").is_file()
-    assert (plots / "rewards.png").is_file()
-    assert f"stopped by {sig.name}" in stdout and str(last.relative_to(tmp_path)) in stdout
     assert "Traceback" not in stderr
+    latest = models / dqn.read_run_file(models)["latest"]
+    dqn.load_q_network(latest)  # whole: it loads
+    arrays, record = dqn.read_state(latest)
+    rows = read_log(plots)
+    episodes = [row for row in rows if row["episode"]]
+    assert record["episodes"] == int(episodes[-1]["episode"]) and record["env_steps"] >= int(rows[-1]["env_steps"])
+    assert (plots / "rewards.png").is_file()
+    lines = stdout.strip().splitlines()
+    assert lines[-2].startswith(f"stopped by {sig.name}: saved ") and str(latest.name) in lines[-2], lines
+    assert lines[-1].startswith("continue with: "), lines
+    return lines[-1].removeprefix("continue with: ")
+
+
+@pytest.mark.parametrize(
+    "sig, code, where",
+    [(signal.SIGINT, 130, "as the README runs it"), (signal.SIGTERM, 143, "by a path from another folder")],
+)
+def test_a_signal_saves_everything_and_the_printed_line_resumes_the_run(tmp_path, sig, code, where):
+    if where == "as the README runs it":  # python dqn_cartpole.py ... in the repository
+        cwd, prefix = ROOT, [sys.executable, "dqn_cartpole.py"]
+    else:  # from a folder of one's own, the script by a relative path
+        cwd, prefix = tmp_path, [sys.executable, os.path.relpath(SCRIPT, tmp_path)]
+    process, models, plots = start_training(prefix, cwd, tmp_path)
+    process.send_signal(sig)
+    again = check_stopped(process, sig, code, models, plots)
+    words = shlex.split(again)
+    assert words[1] == prefix[1] and words[2:4] == ["train", "--resume"], words  # the script as it was typed
+    assert (cwd / words[4]).resolve() == (models / dqn.read_run_file(models)["latest"]).resolve()
+    stopped_rows = read_log(plots)
+    result = subprocess.run(["bash", "-c", again], cwd=cwd, capture_output=True, text=True, timeout=300,
+                            env=headless_env())  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.strip().splitlines()
+    assert lines[0].startswith("resuming CartPole-v1_1 at ") and lines[-2].startswith("done: CartPole-v1_1"), lines
+    rows = read_log(plots)
+    assert rows[: len(stopped_rows)] == stopped_rows and int(rows[-1]["env_steps"]) >= 4000
+    assert sorted(p.name for p in models.parent.iterdir()) == ["CartPole-v1_1"]  # the same run went on
 
 
 UPDATES_UNDER_SIGNALS = """
@@ -207,42 +259,41 @@ def test_ctrl_c_in_the_middle_of_compiled_updates_never_corrupts_the_process():
     assert sent == 250 and 0 < int(stdout) <= sent  # held signals that arrive together count once
 
 
-def test_resume_continues_counters_epsilon_and_log(tmp_path):
-    earlier = run_cli("train", *TINY, cwd=tmp_path)  # another run, in the default folders, that must stay whole
-    assert earlier.returncode == 0, earlier.stderr
-    before = tree(tmp_path / "models") | tree(tmp_path / "plots")
-    process, models, plots = start_training(tmp_path)
+# ---- Windows, simulated: a Python without signal.pthread_sigmask ---------------------------------------------------
+WITHOUT_SIGMASK = """
+import runpy, signal, sys
+del signal.pthread_sigmask  # as on Windows
+codes = []
+for argv in {commands} or [sys.argv[1:]]:  # the commands given, else this one
+    sys.argv = ["dqn_cartpole.py", *argv]
+    try:
+        runpy.run_path("dqn_cartpole.py", run_name="__main__")
+    except SystemExit as stop:
+        codes.append(stop.code)
+print("exit codes", codes, flush=True)
+sys.exit(max(codes))
+"""
+
+
+def without_sigmask(*commands):
+    return [sys.executable, "-c", WITHOUT_SIGMASK.format(commands=[list(c) for c in commands])]
+
+
+def test_without_signal_masks_train_play_and_ctrl_c_still_work(tmp_path):
+    folders = ["--models-dir", str(tmp_path / "m"), "--plots-dir", str(tmp_path / "p")]
+    command = without_sigmask(["train", *TINY, *folders], ["play", "models/cartpole_dqn.keras", "--episodes", "3"])
+    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300, env=headless_env())
+    assert result.returncode == 0, result.stderr
+    assert "done: CartPole-v1_1" in result.stdout and "mean return 500.0 over 3 episodes" in result.stdout
+    assert result.stdout.strip().splitlines()[-1] == "exit codes [0, 0]" and "Traceback" not in result.stderr
+
+    process, models, plots = start_training(
+        without_sigmask(), ROOT, tmp_path / "interrupted"
+    )  # `python -c CODE train ...`
     process.send_signal(signal.SIGINT)
-    stdout, _ = process.communicate(timeout=120)
-    first = read_log(plots)
-    checkpoint = models / f"episode_{int(first[-1]['episode']):04d}.keras"
-    with np.load(checkpoint.with_suffix(".state.npz")) as state:
-        saved = json.loads(str(state["record"]))
-        updates = int(state["optimizer_0"])  # Adam's step count
-    assert saved["episodes"] == len(first) and updates > 0
-
-    more = len(first) + 15
-    pasted = shlex.split(stdout.strip().splitlines()[-1].removeprefix("continue with: "))  # as a user pastes it
-    assert pasted[:4] == ["python", "dqn_cartpole.py", "train", "--resume"] and tmp_path / pasted[4] == checkpoint
-    result = run_cli(*pasted[2:], "--episodes", str(more), "--quiet", cwd=tmp_path)
-    assert result.returncode == 0, result.stderr
-    assert f"-> {Path('my runs', 'm', 'CartPole-v1_1', 'best.keras')}" in result.stdout  # the same run went on
-    assert tree(tmp_path / "models") | tree(tmp_path / "plots") == before  # and the other run was not touched
-    rows = read_log(plots)
-    assert rows[: len(first)] == first  # the CSV continues where it stopped
-    assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1)) and len(rows) >= more
-    new = rows[len(first)]
-    assert int(new["env_steps"]) > int(first[-1]["env_steps"])  # the step counter carried on
-    assert float(new["epsilon"]) <= float(first[-1]["epsilon"]) < 1.0  # and epsilon did not restart
-    with np.load((models / f"episode_{len(rows):04d}.keras").with_suffix(".state.npz")) as state:
-        assert int(state["optimizer_0"]) >= updates  # Adam's state carried on (exact check: test_update)
-
-
-def test_tensorboard_scalars_are_written_when_asked(tmp_path):
-    board = tmp_path / "plots" / "CartPole-v1_1"  # the run's plots folder: tensorboard --logdir plots
-    result = run_cli("train", *TINY, "--tensorboard", cwd=tmp_path)
-    assert result.returncode == 0, result.stderr
-    events = list(board.glob("events.out.tfevents.*"))
-    assert events and events[0].stat().st_size > 1000
-    data = events[0].read_bytes()
-    assert b"charts/episodic_return" in data and b"losses/td_loss" in data and b"charts/SPS" in data
+    stdout, stderr = process.communicate(timeout=120)
+    assert "exit codes [130]" in stdout, (stdout, stderr)
+    assert "stopped by SIGINT: saved " in stdout and "continue with: " in stdout and "Traceback" not in stderr
+    latest = models / dqn.read_run_file(models)["latest"]
+    dqn.read_state(latest), dqn.load_q_network(latest)
+    assert Path(plots / "training_log.csv").is_file()

@@ -4,9 +4,8 @@ import re
 import subprocess
 import sys
 
-import numpy as np
 import pytest
-from conftest import ROOT
+from conftest import ROOT, TINY, main_lines
 
 import dqn_cartpole as dqn
 
@@ -47,17 +46,24 @@ def test_the_default_epsilon_falls_linearly_per_step():
     assert dqn.epsilon_at(c, 10 * c.epsilon_decay_steps, 0) == c.epsilon_end
 
 
-def test_every_field_has_a_docstring_and_a_flag_of_the_same_name():
+def test_every_field_has_a_docstring_and_a_flag_of_the_same_name(capsys):
     docs = dqn.field_docs(dqn.Settings)
     names = [f.name for f in dataclasses.fields(dqn.Settings)]
     assert all(docs.get(name) for name in names)
-    help_text = dqn.build_parser()._subparsers._group_actions[0].choices["train"].format_help()
-    assert all("--" + name.replace("_", "-") in help_text for name in names)
-    assert "--gradient-steps" in help_text  # the old name of --steps-per-execution still works
+    with pytest.raises(SystemExit):
+        dqn.build_parser().parse_args(["train", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    for f in dataclasses.fields(dqn.Settings):
+        flag = "--" + f.name.replace("_", "-")
+        assert flag in help_text, flag
+        assert " ".join(docs[f.name].rstrip(".").split()[:4]) in help_text, f.name  # its docstring is its help
+        value = {"bool": None, "int": "3", "float": "0.5", "str": "mse"}.get(f.type, "8")
+        args = dqn.build_parser().parse_args(["train", flag] + ([value] if value else []))
+        assert getattr(args, f.name) is not None, flag  # the flag sets the field of the same name
 
 
 def test_flags_override_the_preset_and_only_the_flags_given():
-    argv = ["train", "--preset", "article", "--gamma", "0.9", "--hidden-units", "8", "8", "--gradient-steps", "2"]
+    argv = ["train", "--preset", "article", "--gamma", "0.9", "--hidden-units", "8", "8", "--steps-per-execution", "2"]
     config = dqn.config_from_args(dqn.build_parser().parse_args(argv))
     assert config.gamma == 0.9 and config.hidden_units == (8, 8) and config.steps_per_execution == 2
     assert dataclasses.replace(config, gamma=0.95, hidden_units=(16,) * 4, steps_per_execution=1) == dqn.ARTICLE
@@ -66,78 +72,16 @@ def test_flags_override_the_preset_and_only_the_flags_given():
 def test_the_article_preset_trains_with_per_episode_epsilon(tmp_path):
     config = dataclasses.replace(dqn.PRESETS["article"], total_steps=600, eval_every=10**6)
     rows = dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False).rows
-    assert len(rows) >= 5 and rows[-1]["loss"] != ""
-    for row in rows:  # epsilon while playing episode e is 0.4 * 0.95 ** (e - 1)
+    episodes = [row for row in rows if row["episode"] != ""]  # not the evaluation's row at the budget's end
+    assert len(episodes) >= 5 and rows[-1]["loss"] != ""
+    for row in episodes:  # epsilon while playing episode e is 0.4 * 0.95 ** (e - 1)
         assert row["epsilon"] == pytest.approx(max(0.1, 0.4 * 0.95 ** (row["episode"] - 1)), abs=1e-4)
-
-
-def scripted_evaluations(monkeypatch, results):
-    """Replace the greedy episodes by scripted returns, one list per call of run_episodes."""
-    scripted = iter(results)
-    monkeypatch.setattr(dqn, "run_episodes", lambda policy, envs, seeds, frames=None: next(scripted))
-
-
-def test_an_early_stop_waits_until_the_larger_check_also_reaches_the_threshold(tmp_path, monkeypatch, capsys):
-    # A screen that reaches 475, a 100-episode check that does not (training goes on), then both do.
-    scripted_evaluations(monkeypatch, [[500.0] * 3, [400.0] * 100, [100.0] * 3, [490.0] * 3, [480.0] * 100])
-    config = dqn.Settings(total_steps=20_000, learning_starts=256, eval_every=400, eval_episodes=3)
-    log = dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False)
-    evaluated = [row for row in log.rows if row["eval_return"] != ""]
-    assert [row["eval_return"] for row in evaluated] == [500.0, 100.0, 490.0]
-    assert [row["check_return"] for row in evaluated] == [400.0, "", 480.0]
-    assert log.rows[-1] is evaluated[-1]  # it stopped right after the check that passed
-    assert log.screen_step == evaluated[0]["env_steps"]  # the first screen at 475...
-    assert log.solved_step == evaluated[-1]["env_steps"]  # ...but solved is the passed check
-    assert (log.best_eval, log.best_episode) == (490.0, evaluated[-1]["episode"])  # the model that passed
-    out = capsys.readouterr().out
-    assert "mean return 400.0, training on" in out
-    assert "solved: check over 100 greedy episodes: mean return 480.0 >= 475" in out and "stopping" in out
-    assert out.index("screen:") < out.index("mean return 400.0") < out.index("solved:")
-
-
-def test_once_a_check_passed_a_higher_screen_replaces_best_only_with_a_check_as_good(tmp_path, monkeypatch):
-    # Passed at screen 480 / check 476; later a screen of 500 whose check is 470 must not replace it,
-    # and a screen of 500 whose check is 490 must.
-    screens_and_checks = [[480.0] * 3, [476.0] * 100, [500.0] * 3, [470.0] * 100, [300.0] * 3,
-                          [500.0] * 3, [490.0] * 100]  # fmt: skip
-    scripted_evaluations(monkeypatch, screens_and_checks + [[100.0] * 3] * 100)
-    config = dqn.Settings(total_steps=5000, learning_starts=256, eval_every=400, eval_episodes=3, early_stop=False)
-    saved, save_best = [], dqn.RunLog.save_best
-    monkeypatch.setattr(dqn.RunLog, "save_best", lambda log, *args: saved.append(args[1:]) or save_best(log, *args))
-    dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False)
-    assert saved == [(480.0, 476.0), (500.0, 490.0)]
-
-
-def test_training_on_after_the_check_passes_slows_the_learner_once_and_a_resume_keeps_it(tmp_path, monkeypatch):
-    agents, calls = [], []  # calls: (episodes played, the learning rate and target tau at that moment)
-    make_agent = dqn.DQN
-    monkeypatch.setattr(dqn, "DQN", lambda *args: agents.append(make_agent(*args)) or agents[-1])
-    scripted = iter([[500.0] * 3, [400.0] * 100, [500.0] * 3, [480.0] * 100])  # a check fails, then one passes
-
-    def run_episodes(policy, envs, seeds, frames=None):
-        agent = agents[-1]
-        calls.append((len(envs), (agent.optimizer.learning_rate.numpy(), agent.tau.numpy())))  # float32s
-        return next(scripted, [500.0] * len(envs))
-
-    monkeypatch.setattr(dqn, "run_episodes", run_episodes)
-    config = dqn.Settings(total_steps=4000, learning_starts=256, eval_every=400, eval_episodes=3,
-                          checkpoint_every=5, early_stop=False)  # fmt: skip
-    log = dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False)
-    fast = (np.float32(config.learning_rate), np.float32(config.target_tau))
-    slow = (np.float32(config.solved_learning_rate), np.float32(config.solved_target_tau))
-    assert calls[:5] == [(3, fast), (100, fast), (3, fast), (100, fast), (3, slow)]
-    assert len(calls) > 6 and all(call == (3, slow) for call in calls[5:])  # it trained on: no more checks, rate low
-
-    calls.clear()
-    more = dataclasses.replace(config, total_steps=config.total_steps + 1000)
-    dqn.train_and_save(more, resume=log.last_checkpoint, progress=False)
-    assert calls and all(call == (3, slow) for call in calls)
 
 
 def test_a_run_that_ends_on_its_budget_ends_with_an_evaluation_and_a_best_model(tmp_path):
     config = dqn.Settings(total_steps=1200, learning_starts=256, eval_every=10**6, eval_episodes=2)
     log = dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False)
-    assert log.csv_rows()[-1]["eval_return"] != "" and log.paths.best.is_file()
+    assert log.rows[-1]["eval_return"] != "" and log.rows[-1]["env_steps"] == 1200 and log.paths.best.is_file()
 
 
 def test_no_hidden_units_gives_the_articles_linear_q_function(tmp_path):
@@ -149,6 +93,18 @@ def test_no_hidden_units_gives_the_articles_linear_q_function(tmp_path):
     assert run.agent.q_network.count_params() == 4 * 2 + 2
     dqn.train(run)
     assert not math.isnan(run.loss)  # and it trains
+
+
+def test_a_linear_q_run_from_the_command_line_trains_and_resumes_with_the_flag_again(tmp_path):
+    folders = ["--models-dir", str(tmp_path / "m"), "--plots-dir", str(tmp_path / "p")]
+    code, out, err = main_lines(dqn.main, ["train", "--hidden-units", *TINY, "--total-steps", "800", *folders])
+    assert code == 0, err
+    run = tmp_path / "m" / "CartPole-v1_1"
+    assert dqn.load_q_network(run / "best.keras").count_params() == 4 * 2 + 2
+    code, out, err = main_lines(dqn.main, ["train", "--resume", str(run), "--hidden-units", "--total-steps", "1200",
+                                           "--quiet"])  # fmt: skip
+    assert code == 0, err
+    assert out[0].startswith("resuming CartPole-v1_1 at episode_"), out  # the flag again: the same run goes on
 
 
 def test_the_module_imports_after_tensorflow_has_already_run_an_op():

@@ -77,23 +77,40 @@ def balancing_policy(seed: int):
     return policy
 
 
-def test_evaluation_on_the_vector_twin_plays_the_same_episodes_as_the_single_envs(monkeypatch):
-    seeds = dqn.env_seeds(3, "check", 60)
-    envs = [dqn.make_single_env("CartPole-v1") for _ in seeds]
-    twins, make_twin = [], dqn.vector_twin
-    monkeypatch.setattr(dqn, "vector_twin", lambda envs: twins.append(make_twin(envs)) or twins[-1])
-    together = dqn.run_episodes(balancing_policy(0), envs, seeds)
-    assert isinstance(twins[0], gym.vector.VectorEnv)  # so that call stepped every episode at once
-    monkeypatch.setattr(dqn, "vector_twin", lambda envs: None)  # each env steps itself, as play --human does
-    one_by_one = dqn.run_episodes(balancing_policy(0), envs, seeds)
-    assert together == one_by_one
-    assert 500.0 in together and min(together) < 300 and len(set(together)) > 10  # falls and time limits
+def pushing(states):
+    """Push towards the side the pole leans to: the same action for the same state, every time."""
+    return (states[:, 2] + 0.5 * states[:, 3] > 0).astype(np.int64)
 
 
-def test_the_vector_twin_keeps_a_longer_time_limit_and_is_not_used_where_an_env_renders():
-    long = [dqn.make_single_env("CartPole-v1", max_steps=700) for _ in range(3)]
-    seeds = [1, 2, 3]
-    returns = dqn.run_episodes(lambda s: (s[:, 2] + 0.5 * s[:, 3] > 0).astype(np.int64), long, seeds)
-    assert max(returns) == 700.0  # past CartPole-v1's 500
-    assert dqn.vector_twin([dqn.make_single_env("CartPole-v1", "rgb_array")]) is None
-    assert dqn.vector_twin([dqn.make_single_env("Acrobot-v1")]) is None  # no NumPy vector env: one by one
+def test_run_episodes_plays_one_episode_in_each_env_from_one_seed_and_counts_it_to_its_end():
+    envs = dqn.evaluation_envs("CartPole-v1", 16)
+    assert isinstance(envs, gym.vector.VectorEnv) and envs.num_envs == 16
+    returns = dqn.run_episodes(balancing_policy(0), envs, seed=5)
+    assert len(returns) == 16 and 500.0 in returns and min(returns) < 300 and len(set(returns)) > 2
+    assert dqn.run_episodes(balancing_policy(0), envs, seed=5) == returns  # one reset(seed) starts them all
+    assert dqn.run_episodes(balancing_policy(0), envs, seed=6) != returns
+    # Each return is that episode's alone: replayed in a single env from the same first state, a policy that
+    # decides by the state alone falls at the same step (an ended env steps on with the others, unseen).
+    first, _ = envs.reset(seed=7)
+    quick = lambda states: np.ones(len(states), np.int64)  # noqa: E731 - always push right: 8 to 12 steps
+    returns = dqn.run_episodes(quick, envs, seed=7)
+    for state, episode_return in zip(first, returns):
+        env = dqn.make_single_env("CartPole-v1")
+        env.reset(seed=0)
+        env.unwrapped.state = np.array(state, np.float64)
+        steps, done = 0, False
+        while not done:
+            _, _, terminated, truncated, _ = env.step(1)
+            steps, done = steps + 1, terminated or truncated
+        assert episode_return == steps
+    assert len(set(returns)) > 1
+
+
+def test_a_longer_time_limit_frames_and_an_env_without_a_numpy_vector_version():
+    assert max(dqn.run_episodes(pushing, dqn.evaluation_envs("CartPole-v1", 3, max_steps=700), seed=1)) == 700.0
+    frames = []
+    drawn = dqn.evaluation_envs("CartPole-v1", 2, render_mode="rgb_array")
+    returns = dqn.run_episodes(lambda s: np.zeros(len(s), np.int64), drawn, seed=1, frames=frames)
+    assert len(frames) == returns[0] + 1 and frames[0].shape == (400, 600, 3)  # the first episode, from its start
+    acrobot = dqn.evaluation_envs("Acrobot-v1", 3, max_steps=50)  # no NumPy vector env: Gymnasium's loop of envs
+    assert dqn.run_episodes(lambda s: np.zeros(len(s), np.int64), acrobot, seed=1) == [-50.0] * 3

@@ -1,13 +1,18 @@
-"""Every mistake gets one clear sentence and a non-zero exit, never a traceback."""
+"""Every mistake gets one clear line that names the flag or the file, exit 2, and nothing written; damaged files and
+a disk that fails get one line too, never a traceback."""
 
 import os
+import shlex
+import shutil
+import subprocess
 
 import keras
+import numpy as np
 import pytest
-from conftest import SHIPPED, TINY, run_cli
+from conftest import SCRIPT, SHIPPED, TINY, hashes, main_lines, run_cli
 from keras import layers
 
-import dqn_cartpole
+import dqn_cartpole as dqn
 
 
 @pytest.fixture(scope="module")
@@ -20,59 +25,77 @@ def bad_files(tmp_path_factory):
     keras.Model(inputs, layers.Dense(2)(layers.Lambda(lambda x: x * 2)(inputs))).save(folder / "lambda.keras")
     wide = keras.Input((6,))  # an Acrobot-shaped network: 6 inputs, 3 actions
     keras.Model(wide, layers.Dense(3)(wide)).save(folder / "acrobot.keras")
-    (folder / "a_file").write_text("")
+    (folder / "checkpoints").mkdir()  # a folder of checkpoints with no run.json
+    shutil.copyfile(SHIPPED, folder / "checkpoints" / "episode_0010.keras")
     return folder
 
 
-def one_line_error(argv, capsys) -> str:
-    """Run main(argv) in-process; it must exit non-zero with exactly one line on stderr."""
-    code = dqn_cartpole.main(argv)
-    out, err = capsys.readouterr()
-    assert code != 0
-    assert out == "" and len(err.strip().splitlines()) == 1, err
-    assert err.startswith("error: ")
-    return err
+def refused(argv, cwd, stdout=()) -> str:
+    """main(argv) in `cwd`: exit 2, exactly one line `error: ...` on stderr, nothing on stdout (but the lines
+    `stdout` allows), nothing written."""
+    before = hashes(cwd)
+    code, out, err = main_lines(dqn.main, argv)
+    assert code == 2 and len(err) == 1 and err[0].startswith("error: "), (code, out, err)
+    assert all(any(line.startswith(start) for start in stdout) for line in out), out
+    assert hashes(cwd) == before, "it wrote something"
+    return err[0]
 
 
 @pytest.mark.parametrize(
     "argv, expected",
     [
-        (["play", "{d}/missing.keras"], "missing.keras does not exist"),
-        (["play", "{d}/empty.keras"], "empty.keras is not a Keras model file"),
-        (["play", "{d}/random.keras"], "random.keras is not a Keras model file"),
-        (["play", "{d}/notes.keras"], "notes.keras is not a Keras model file"),
-        (
-            ["play", "{d}/acrobot.keras"],
-            "acrobot.keras maps (6,) to (3,), but CartPole-v1 needs (4,) to (2,)",
-        ),
-        (["play", "{d}/lambda.keras"], "lambda.keras carries code"),
-        (["play", str(SHIPPED), "--gif", "{d}/no/such/folder/x.gif"], "folder of --gif"),
-        (["play", str(SHIPPED), "--gif", "{d}"], "is a folder: give a file name, such as"),
-        (["play", "{d}"], "is a folder with no best.keras in it"),
-        (["train", "--resume", "{d}"], "is a folder with no checkpoint to resume in it"),
-        (["train", "--seed", "-1"], "got -1: change --seed"),
-        (["play", str(SHIPPED), "--episodes", "0"], "episodes must be a positive"),
+        (["play", "{d}/missing.keras"], "{d}/missing.keras does not exist"),
+        (["play", "{d}/empty.keras"], "{d}/empty.keras is not a loadable Keras model file"),
+        (["play", "{d}/random.keras"], "{d}/random.keras is not a loadable Keras model file"),
+        (["play", "{d}/notes.keras"], "{d}/notes.keras is not a loadable Keras model file"),
+        (["play", "{d}/acrobot.keras"], "acrobot.keras maps (6,) to (3,), but CartPole-v1 needs (4,) to (2,)"),
+        (["play", "{d}/lambda.keras"], "{d}/lambda.keras carries code"),
+        (["play", str(SHIPPED), "--gif", "{d}/no/such/folder/x.gif"], "--gif {d}/no/such/folder/x.gif must name"),
+        (["play", str(SHIPPED), "--gif", "{d}"], "--gif {d} must name a file"),
+        (["play", "{d}"], "{d} is a folder with no best.keras in it"),
+        (["play", str(SHIPPED), "--episodes", "0"], "--episodes must be a positive whole number, got 0"),
+        (["play", str(SHIPPED), "--seed", "-1"], "--seed must be a whole number of at least 0, got -1"),
+        (["play", str(SHIPPED), "--max-steps", "0"], "--max-steps must be a positive whole number"),
         (["play", str(SHIPPED), "--random"], "not both"),
-        (["train", "--resume", "{d}/missing.keras"], "missing.keras does not exist"),
+        (["play"], "give either a CHECKPOINT to play or --random"),
+        (["train", "--resume", "{d}"], "{d} is not a run's folder with a checkpoint (its run.json names none)"),
+        (["train", "--resume", "{d}/checkpoints"], "{d}/checkpoints is not a run's folder"),  # no run.json
+        (["train", "--resume", "{d}/missing.keras"], "{d}/missing.keras does not exist"),
+        (["train", "--resume", "{d}/checkpoints/episode_0010.keras"], "has no episode_0010.state.npz beside it"),
+        (["train", "--seed", "-1"], "--seed must be a whole number of at least 0, got -1"),
         (["train", "--env", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
-        (["train", "--env", "Pendulum-v1"], "needs Discrete actions"),
-        (["train", "--env", "FrozenLake-v1"], "needs a 1-D Box"),
-        (["train", "--episodes", "0"], "episodes must be a positive whole number, got 0"),
-        (["train", "--epsilon-start", "1.5"], "epsilon_start must lie in [0, 1], got 1.5"),
-        (["train", "--epsilon-end", "-0.1"], "epsilon_end must lie in [0, 1]"),
-        (["train", "--gamma", "1"], "gamma must lie in [0, 1), got 1.0"),
-        (["train", "--batch-size", "20000", "--memory-size", "10000"], "batch_size (20000) cannot exceed"),
-        (["train", "--checkpoint-every", "0"], "checkpoint_every must be a positive"),
-        (["train", "--memory-size", "500"], "learning_starts (1000) cannot exceed memory_size (500)"),
-        (["train", "--learning-rate", "0"], "learning_rate must be positive, got 0.0"),
-        (["train", "--learning-rate", "-0.001"], "learning_rate must be positive"),
-        (["train", "--models-dir", "{d}/a_file/models", "--plots-dir", "{d}/ok"], "cannot write to folder"),
-        (["train", "--plots-dir", "{d}/a_file/plots", "--models-dir", "{d}/ok"], "cannot write to folder"),
+        (["train", "--env", "Pendulum-v1"], "Pendulum-v1 has observations"),
+        (["train", "--env", "FrozenLake-v1"], "this DQN needs a 1-D Box and Discrete actions"),
+        (["train", "--episodes", "0"], "--episodes must be a positive whole number, got 0"),
+        (["train", "--epsilon-start", "1.5"], "--epsilon-start must be in [0, 1], got 1.5"),
+        (["train", "--epsilon-end", "-0.1"], "--epsilon-end must be in [0, 1]"),
+        (["train", "--gamma", "1"], "--gamma must be in [0, 1), got 1.0"),
+        (["train", "--batch-size", "20000", "--memory-size", "10000"], "--batch-size cannot exceed --memory-size"),
+        (["train", "--checkpoint-every", "0"], "--checkpoint-every must be a positive whole number"),
+        (
+            ["train", "--memory-size", "500", "--learning-starts", "600"],
+            "--learning-starts cannot exceed --memory-size",
+        ),
+        (["train", "--learning-rate", "0"], "--learning-rate must be positive and finite, got 0.0"),
+        (["train", "--learning-rate", "-0.001"], "--learning-rate must be positive and finite"),
+        (["train", "--learning-rate", "inf"], "--learning-rate must be positive and finite, got inf"),
+        (["train", "--solved-learning-rate", "nan"], "--solved-learning-rate must be positive and finite"),
+        (["train", "--num-envs", "12"], "--train-every must be a multiple of --num-envs"),
+        (["train", "--name", "/abs"], "--name '/abs' must be 1-80 letters"),
+        (["train", "--name", ""], "--name '' must be 1-80 letters"),
+        (["train", "--name", "a/b"], "--name 'a/b' must be"),
+        (["train", "--name", "x" * 300], "--name 'xxxx"),
+        (["train", "--name", ".."], "--name '..' must be"),
+        (["train", "--models-dir", "a_file/models"], "a_file/models"),
+        (["train", "--plots-dir", "a_file/plots"], "a_file/plots"),
     ],
 )
-def test_bad_input_gets_one_clear_line(bad_files, capsys, argv, expected):
+def test_bad_input_gets_one_clear_line_and_nothing_is_written(bad_files, tmp_path, monkeypatch, argv, expected):
+    monkeypatch.chdir(tmp_path)  # where train would make models/ and plots/
+    (tmp_path / "a_file").write_text("")
     argv = [a.format(d=bad_files) for a in argv]
-    assert expected in one_line_error(argv, capsys)
+    argv = [argv[0], *TINY, *argv[1:]] if argv[0] == "train" else argv  # the flags tested come last and win
+    assert expected.format(d=bad_files) in refused(argv, tmp_path)
 
 
 def test_a_bad_checkpoint_from_the_shell_prints_one_line_and_no_tensorflow_log(bad_files):
@@ -80,14 +103,8 @@ def test_a_bad_checkpoint_from_the_shell_prints_one_line_and_no_tensorflow_log(b
     assert result.returncode == 2
     assert result.stdout == ""
     assert result.stderr.strip().splitlines() == [
-        f"error: {bad_files / 'random.keras'} is not a Keras model file (.keras)."
+        f"error: {bad_files / 'random.keras'} is not a loadable Keras model file (.keras)."
     ]
-
-
-def test_a_bad_number_from_the_shell_prints_one_line(tmp_path):
-    result = run_cli("train", *TINY, "--gamma", "1.5", "--models-dir", str(tmp_path))
-    assert result.returncode == 2
-    assert result.stderr.strip().splitlines() == ["error: gamma must lie in [0, 1), got 1.5."]
 
 
 def test_an_interrupted_save_leaves_the_old_file_whole(tmp_path):
@@ -100,7 +117,7 @@ def test_an_interrupted_save_leaves_the_old_file_whole(tmp_path):
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        dqn_cartpole.atomic_write(target, crash_halfway)
+        dqn.atomic_write(target, crash_halfway)
     assert target.read_bytes() == b"the good model"
     assert list(tmp_path.iterdir()) == [target]
 
@@ -113,15 +130,147 @@ def test_a_mistyped_flag_value_gets_the_error_and_one_hint_not_the_usage():
     assert hint == "see: python dqn_cartpole.py train --help"
 
 
-def test_a_refusal_that_another_flag_would_fix_names_that_flag(capsys):
-    err = one_line_error(["train", "--num-envs", "12"], capsys)
-    assert "train_every (16) must be a multiple of num_envs (12)" in err and "--train-every" in err
-
-
-def test_play_human_without_a_display_is_refused_in_one_line():
-    result = run_cli("play", str(SHIPPED), "--human")  # run_cli removes DISPLAY
-    assert result.returncode == 2 and result.stdout == ""
-    assert result.stderr.strip().splitlines() == [
+def test_play_human_without_a_display_is_refused_in_one_line(monkeypatch, tmp_path):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert refused(["play", str(SHIPPED), "--human"], tmp_path) == (
         "error: --human needs a display and none was found (DISPLAY is not set): play headless, "
         "or write an animation with --gif PATH."
-    ]
+    )
+
+
+# ---- Damaged files and folders --------------------------------------------------------------------------------
+SMALL = ["--total-steps", "800", "--learning-starts", "256", "--checkpoint-every", "10", "--eval-every", "400",
+         "--eval-episodes", "2", "--quiet"]  # fmt: skip
+
+
+def a_run(folder) -> tuple:
+    """A finished run at home in `folder`/models and `folder`/plots: its models and plots folders."""
+    code, _, err = main_lines(dqn.main, ["train", *SMALL, "--models-dir", str(folder / "models"), "--plots-dir",
+                                         str(folder / "plots")])  # fmt: skip
+    assert code == 0, err
+    return folder / "models" / "CartPole-v1_1", folder / "plots" / "CartPole-v1_1"
+
+
+def latest(models):
+    return models / dqn.read_run_file(models)["latest"]
+
+
+def test_a_truncated_latest_state_is_named_in_one_line_and_nothing_is_rewritten(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    models, _ = a_run(tmp_path)
+    state = dqn.state_path(latest(models))
+    state.write_bytes(state.read_bytes()[:1000])
+    err = refused(["train", "--resume", str(models), "--total-steps", "1600", "--quiet"], tmp_path)
+    assert str(state) in err and "damaged" in err, err
+
+
+def test_a_keras_file_that_is_not_a_model_is_refused_in_one_line(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    models, _ = a_run(tmp_path)
+    (models / "best.keras").write_text("not a model\n")
+    err = refused(["play", str(models)], tmp_path)  # a run's folder plays its best.keras
+    assert f"{models / 'best.keras'} is not a loadable Keras model file" in err
+    latest(models).write_bytes(b"")  # the latest checkpoint's model, cut short: its own run would go on from it
+    err = refused(["train", "--resume", str(models), "--total-steps", "1600", "--quiet"], tmp_path, ["resuming "])
+    assert latest(models).name in err, err
+    older = sorted(models.glob("episode_*.keras"))[0]  # an older one: a resume from it would be a new run
+    older.write_bytes(b"")
+    err = refused(["train", "--resume", str(older), "--total-steps", "1600", "--quiet"], tmp_path, ["note: "])
+    assert older.name in err, err
+
+
+def no_traceback(code, out, err):
+    assert code != 0 and len(err) == 1 and err[0].startswith("error: "), (code, out, err)
+    assert not any("Traceback" in line for line in out + err)
+
+
+def test_a_plots_folder_replaced_by_a_file_before_a_resume_gets_one_line(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    models, plots = a_run(tmp_path)
+    shutil.rmtree(plots)
+    plots.write_text("a file where the run's plots folder was\n")
+    code, out, err = main_lines(dqn.main, ["train", "--resume", str(models), "--total-steps", "1600", "--quiet"])
+    no_traceback(code, out, err)
+    assert code == 2 and os.path.relpath(plots) in err[0], err  # refused before it trains
+
+
+def test_a_plots_folder_replaced_by_a_file_mid_run_gets_one_line(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    plots = tmp_path / "plots" / "CartPole-v1_1"
+    make_envs = dqn.make_envs
+
+    def envs_whose_plots_go(env_id, num_envs):  # at env step 400, the run's plots folder becomes a file
+        envs, steps = make_envs(env_id, num_envs), [0]
+        step = envs.step
+
+        def stepping(actions):
+            steps[0] += num_envs
+            if steps[0] == 400:
+                shutil.rmtree(plots)
+                plots.write_text("a file\n")
+            return step(actions)
+
+        envs.step = stepping
+        return envs
+
+    monkeypatch.setattr(dqn, "make_envs", envs_whose_plots_go)
+    code, out, err = main_lines(dqn.main, ["train", *SMALL, "--total-steps", "1600"])
+    no_traceback(code, out, err)
+    assert code == 1 and f"could not write plots/{plots.name}/training_log.csv" in err[0], err
+    assert out[-1].startswith("continue with: ") and out[-1].endswith(".keras"), out
+
+
+@pytest.fixture
+def tmpfs(tmp_path):
+    """Mount a small tmpfs (needs root): a disk that can fill, or be made read-only."""
+    folder = tmp_path / "disk"
+    folder.mkdir()
+
+    def mount(*options):
+        result = subprocess.run(["mount", "-t", "tmpfs", "-o", ",".join(options), "tmpfs", str(folder)],
+                                capture_output=True, text=True)  # fmt: skip
+        if result.returncode:
+            pytest.skip(f"cannot mount a tmpfs here ({result.stderr.strip()}): needs root")
+
+    def remount(*options):
+        subprocess.run(["mount", "-o", ",".join(["remount", *options]), str(folder)], check=True)
+
+    yield folder, mount, remount
+    subprocess.run(["umount", str(folder)], capture_output=True)
+
+
+def test_a_read_only_run_folder_gets_one_line(tmpfs, monkeypatch):
+    disk, mount, remount = tmpfs
+    mount("size=64m")
+    monkeypatch.chdir(disk)
+    models, _ = a_run(disk)
+    remount("ro")
+    before = hashes(disk)
+    code, out, err = main_lines(dqn.main, ["train", "--resume", str(models), "--total-steps", "1600", "--quiet"])
+    no_traceback(code, out, err)
+    assert str(models) in err[0] and "read-only" in err[0].lower(), err
+    assert hashes(disk) == before
+
+
+def test_a_disk_that_fills_mid_run_stops_with_one_line_and_the_last_good_checkpoint_resumes(tmpfs):
+    disk, mount, remount = tmpfs
+    mount("size=1500k")  # a TINY run's checkpoints are about 350 kB each: the disk fills after the first few
+    result = run_cli("train", *TINY, "--checkpoint-every", "5", cwd=disk)
+    assert result.returncode == 1, (result.stdout, result.stderr)
+    err = result.stderr.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in result.stderr, result.stderr
+    assert err[0].startswith("error: could not write ") and "No space left on device" in err[0], err
+    good = err[0].split("the run's last good checkpoint is ")[1]
+    assert (disk / good).is_file() and dqn.state_path(disk / good).is_file(), err
+    dqn.read_state(disk / good)  # whole: it loads
+    dqn.load_q_network(disk / good)
+    again = result.stdout.strip().splitlines()[-1]
+    assert again.startswith("continue with: ") and shlex.split(again)[-1] == good, again
+    assert str(SCRIPT) in again
+    remount("size=64m")  # room again: the checkpoint resumes, as the line says, in its run's folders
+    code, out, err = main_lines(dqn.main, ["train", "--resume", str(disk / good), "--quiet"])
+    assert code == 0, err
+    assert out[0] == f"resuming CartPole-v1_1 at {os.path.basename(good)}" and "done: CartPole-v1_1" in out[-2], out
+    assert len(list((disk / "models").iterdir())) == 1
+    np.testing.assert_equal(dqn.read_state(latest(disk / "models" / "CartPole-v1_1"))[1]["env_steps"], 1600)

@@ -22,7 +22,7 @@ def test_each_env_trains_a_few_hundred_steps_and_play_loads_its_best_model(tmp_p
     assert f"done: {env_id}_1" in out, out
     assert dqn.main(["play", str(tmp_path / "m" / f"{env_id}_1"), "--episodes", "2"]) == 0  # no --env: the run's
     lines = capsys.readouterr().out.strip().splitlines()
-    assert len(lines) == 3 and re.fullmatch(r"mean return \S+ over 2 episodes", lines[-1]), lines
+    assert len(lines) == 3 and re.fullmatch(r"mean return \S+ over 2 episodes \(seed \d+\)", lines[-1]), lines
 
 
 def test_lunarlander_without_box2d_is_refused_in_one_line_that_gives_the_install_command(monkeypatch, capsys):

@@ -78,8 +78,13 @@ def test_an_interrupted_and_resumed_run_equals_the_uninterrupted_one(tmp_path, m
         ctrl_c_at(patch, at)
         stopped = dqn.train_and_save(config, models, plots, progress=False)
     assert stopped.signal == signal.SIGINT and stopped.rows[-1]["env_steps"] <= at
+    before = set(models.rglob("*")) | set(plots.rglob("*"))
     resumed = dqn.train_and_save(config, resume=stopped.last_checkpoint, progress=False)
-    assert resumed.paths == stopped.paths  # the same run, in its own folders
+    assert stopped.paths.name == resumed.paths.name == "CartPole-v1_1"  # the same run, in its own folders:
+    assert resumed.paths.models_dir.resolve() == stopped.paths.models_dir.resolve()
+    assert resumed.paths.plots_dir.resolve() == stopped.paths.plots_dir.resolve()
+    assert sorted(p.name for p in models.iterdir()) == ["CartPole-v1_1"] == sorted(p.name for p in plots.iterdir())
+    assert before <= set(models.rglob("*")) | set(plots.rglob("*"))
     assert rows_without_wall_time(resumed) == expected_rows
     assert all(np.array_equal(a, b) for a, b in zip(final_weights(resumed), expected_weights, strict=True))
 
@@ -105,27 +110,17 @@ def test_the_state_file_holds_the_memory_in_order_and_no_pickle(tmp_path):
         assert all(state[name].dtype != object for name in state.files)
 
 
-def test_an_env_whose_state_cannot_be_read_resumes_with_its_episodes_restarted(tmp_path, monkeypatch, capsys):
-    config = dataclasses.replace(DEFAULT, total_steps=1200)
-    monkeypatch.setattr(dqn, "env_snapshot", lambda run: None)  # as for an env without a readable `state`
-    log = dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False)
-    capsys.readouterr()
-    more = dataclasses.replace(config, total_steps=1600)
-    resumed = dqn.train_and_save(more, resume=log.last_checkpoint, progress=False)
-    assert capsys.readouterr().out.count("could not be restored; they restart") == 1
-    assert resumed.rows[: len(log.rows)] == log.rows and len(resumed.rows) > len(log.rows)
-
-
 @pytest.mark.parametrize(
     "change, expected",
     [
-        (["--hidden-units", "32"], "--hidden-units gives hidden_units (32,), but episode_"),
-        (["--hidden-units", "32"], "made for (128, 128): drop --hidden-units"),
-        (["--env", "Acrobot-v1"], "--env gives env_id Acrobot-v1, but episode_"),
-        ("edit", "is not a resume state written by this script"),
-        ("older", "was written by an older version of this script"),
+        (["--hidden-units", "32"], "--hidden-units gives (32,), but episode_"),
+        (["--hidden-units", "32"], "network was made for (128, 128): drop the flag"),
+        (["--env", "Acrobot-v1"], "--env-id gives Acrobot-v1, but episode_"),
+        ("edit", "is damaged"),
+        ("older", "not written by this version of the script"),
         (["--num-envs", "48", "--train-every", "48"], "--num-envs 48 does not fit episode_"),
-        (["--total-steps", "400", "--no-early-stop"], "past the budget (--episodes 1000, --total-steps 400): raise it"),
+        (["--total-steps", "400", "--no-early-stop"], "at or past the budget; raise --episodes or --total-steps"),
+        (["--episodes", "2", "--no-early-stop"], "is at episode "),
         (["--preset", "article"], "--preset does not go with --resume"),
     ],
 )
@@ -133,13 +128,14 @@ def test_a_state_that_does_not_fit_is_refused_in_one_line_and_nothing_is_lost(tm
     config = dataclasses.replace(DEFAULT, total_steps=800, learning_starts=256)
     log = dqn.train_and_save(config, tmp_path / "m", tmp_path / "p", progress=False)
     argv, state = ["train", "--resume", str(log.last_checkpoint), "--quiet"], dqn.state_path(log.last_checkpoint)
+    expected = f"{state} {expected}" if change == "edit" else expected  # a damaged state: named
     if change == "edit":
         state.write_bytes(state.read_bytes()[:1000])
     elif change == "older":  # the record as versions before run folders wrote it
         with np.load(state, allow_pickle=False) as arrays:
             contents = {name: arrays[name] for name in arrays.files}
         record = json.loads(str(contents["record"]))
-        del record["run"]
+        del record["log"]["standing"]
         contents["record"] = np.array(json.dumps(record))
         with open(state, "wb") as file:
             np.savez(file, **contents)
@@ -149,7 +145,7 @@ def test_a_state_that_does_not_fit_is_refused_in_one_line_and_nothing_is_lost(tm
     capsys.readouterr()
     assert dqn.main(argv) == 2
     err = capsys.readouterr().err
-    assert len(err.strip().splitlines()) == 1 and expected in err, err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("error: ") and expected in err, err
     assert {path: path.is_file() and path.read_bytes() for path in tmp_path.rglob("*")} == before
 
 

@@ -115,7 +115,9 @@ def test_any_env_with_a_flat_box_and_discrete_actions_trains(tmp_path):
 
 
 # Compiled code kept on disk: a process that finds it skips XLA's compile and learns exactly the same weights.
+# DQN_XLA_CACHE is read when the module loads TensorFlow (on import), so each probe is a process of its own.
 CACHE_PROBE = """
+import hashlib, os, re
 import numpy as np, dqn_cartpole as d
 d.keras.utils.set_random_seed(0)
 agent, rng = d.DQN(4, 2, d.Config(batch_size=8)), np.random.default_rng(0)
@@ -124,14 +126,18 @@ for _ in range(100):
     memory.store(rng.normal(size=4), rng.integers(2), rng.normal(size=4), 1.0, rng.random() < 0.1)
 for _ in range(5):
     agent.learn(memory.sample(8, 4))
-print(d.XLA_CACHE, d.weights_digest(agent.q_network))
+folder = re.search(r"--tf_xla_persistent_cache_directory=(\\S+)", os.environ.get("TF_XLA_FLAGS", ""))
+digest = hashlib.sha256(b"".join(w.tobytes() for w in agent.q_network.get_weights())).hexdigest()
+print(folder[1] if folder else None, digest)
 """
 
 
 def test_compiled_code_is_kept_on_disk_and_a_run_from_it_learns_the_same_weights(tmp_path):
+    home = tmp_path / "home"
+
     def probe(cache: str) -> list[str]:
         env = {k: v for k, v in os.environ.items() if k != "TF_XLA_FLAGS"}  # this process's own cache flag
-        env |= {"DQN_XLA_CACHE": cache, "XDG_CACHE_HOME": str(tmp_path / "home"), "PYTHONPATH": str(ROOT)}
+        env |= {"HOME": str(home), "PYTHONPATH": str(ROOT), "DQN_XLA_CACHE": cache}
         result = subprocess.run([sys.executable, "-c", CACHE_PROBE], env=env, capture_output=True, text=True)
         assert result.returncode == 0, result.stderr[-2000:]
         return result.stdout.split()
@@ -144,4 +150,4 @@ def test_compiled_code_is_kept_on_disk_and_a_run_from_it_learns_the_same_weights
     again = probe(str(cache))
     assert again == first and [path.stat().st_mtime_ns for path in sorted(cache.glob("*.pb"))] == stamps  # read
     off = probe("off")
-    assert off == ["None", first[1]] and not (tmp_path / "home" / "dqn_cartpole").exists()  # none kept, same weights
+    assert off == ["None", first[1]] and not (home / ".cache" / "dqn_cartpole").exists()  # none kept, same weights
