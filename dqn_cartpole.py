@@ -583,27 +583,43 @@ def lock(folder: Path):
 
 
 def new_run_paths(models_root, plots_root, prefix: str, settings: Settings, resumed_from=None):
-    """Claim the next free PREFIX_N, a run of its own whatever else is there: its paths and its lock."""
+    """Claim the next free PREFIX_N in both roots, a run of its own whatever else is there: its paths and its lock."""
     roots, pattern = [Path(models_root), Path(plots_root)], re.compile(re.escape(prefix) + r"_(\d+)")
     for root in roots:  # a root that is a file, or lies inside one, is refused before any folder is made
         found = next(folder for folder in (root.absolute(), *root.absolute().parents) if folder.exists())
         if not found.is_dir():
             raise ValueError(f"cannot make the run's folders in {root}: {found} is a file, not a folder.")
     taken = [int(m[1]) for root in roots if root.is_dir() for p in root.iterdir() if (m := pattern.fullmatch(p.name))]
+    made, handle = [], None  # what this command made: removed again if it cannot finish
     try:
         for number in itertools.count(max(taken, default=0) + 1):
             paths = RunPaths(roots[0] / f"{prefix}_{number}", roots[1] / f"{prefix}_{number}")
             with contextlib.suppress(FileExistsError):  # a run that started beside this one took N: the next
                 paths.models_dir.mkdir(parents=True)
                 break
+        made.append(paths.models_dir)
         handle = lock(paths.models_dir)
-        paths.plots_dir.mkdir(parents=True, exist_ok=True)  # the same folder, where both roots are one
+        if paths.plots_dir.resolve() != paths.models_dir.resolve():  # unless both roots are one folder
+            paths.plots_dir.mkdir(parents=True)  # fails if it exists: no other run's files are written over
+            made.append(paths.plots_dir)
         paths.write_run_file(folder=str(paths.models_dir.resolve()), plots=str(paths.plots_dir.resolve()),
                              prefix=prefix, latest=None, resumed_from=resumed_from and str(resumed_from),
                              settings=dataclasses.asdict(settings))  # fmt: skip
-    except OSError as error:  # a root that is a file, or cannot be written
-        raise ValueError(f"cannot make the run's folders in {models_root} and {plots_root} ({error}).") from None
-    return paths, handle
+        (paths.plots_dir / OWNER).write_text(str(paths.models_dir.resolve()))
+        return paths, handle
+    except (OSError, ValueError) as error:  # a root that cannot be written
+        if handle is not None:
+            handle.close()
+        with contextlib.suppress(OSError):
+            for folder in reversed(made):
+                for leftover in folder.iterdir():  # the files this command wrote into it
+                    leftover.unlink()
+                folder.rmdir()
+        why = error.strerror if isinstance(error, OSError) else error
+        raise ValueError(f"cannot make the run's folders in {models_root} and {plots_root} ({why}).") from None
+
+
+OWNER = ".owner"  # in a run's plots folder: the models folder of the run it belongs to
 
 
 def resume_paths(checkpoint: Path, settings: Settings, models_root, plots_root, name: str | None):
@@ -611,26 +627,31 @@ def resume_paths(checkpoint: Path, settings: Settings, models_root, plots_root, 
     latest checkpoint of a run at home (its run.json names this folder) and no other folder was asked; else a new
     run, beside the source if that is at home."""
     folder, info = checkpoint.parent, read_run_file(checkpoint.parent)
-    home = info.get("folder") == str(folder.resolve())
+    home, asked = info.get("folder") == str(folder.resolve()), name or models_root or plots_root
+    handle = lock(folder) if home and not asked else None  # one command at a time: refused while another trains it
+    info = read_run_file(folder) if handle else info  # as the last command on the run left it
+    plots = Path(shorter(info["plots"])) if home else None
+    owner = plots and (plots / OWNER).is_file() and (plots / OWNER).read_text()
     reasons = [  # for a new run: the first that applies
         (not info, f"{folder} holds no run.json"),
         (not home, f"{folder} was copied or moved from {info.get('folder')}"),
         (checkpoint.name != info.get("latest"), f"{checkpoint.name} is not where {folder.name} left off"),
-        (name or models_root or plots_root, "as asked (--name, --models-dir or --plots-dir)"),
+        (asked, "as asked (--name, --models-dir or --plots-dir)"),
+        (plots and plots.is_dir() and owner != str(folder.resolve()), f"{plots} holds another run's files"),
     ]
     why = next((why for applies, why in reasons if applies), None)
     if why is None:
-        handle, paths = lock(folder), RunPaths(folder, Path(shorter(info["plots"])))
-        with contextlib.suppress(OSError):
-            paths.plots_dir.mkdir(parents=True, exist_ok=True)  # made again where it was deleted
-        went_on = read_run_file(folder).get("latest") != checkpoint.name  # while this command started
-        if went_on or not paths.plots_dir.is_dir():
+        try:
+            plots.mkdir(parents=True, exist_ok=True)  # made again where it was deleted
+            (plots / OWNER).write_text(str(folder.resolve()))
+        except OSError as error:
             handle.close()
-            why = f"{folder.name} went on past {checkpoint.name}: resume {folder} for its latest"
-            raise ValueError(f"{why}." if went_on else f"cannot make the run's plots folder {paths.plots_dir}.")
-        return paths, handle, f"resuming {folder.name} at {checkpoint.name}"
+            raise ValueError(f"cannot make the run's plots folder {plots} ({error.strerror}).") from None
+        return RunPaths(folder, plots), handle, f"resuming {folder.name} at {checkpoint.name}"
+    if handle is not None:
+        handle.close()
     models_root = models_root or (folder.parent if home else "models")
-    plots_root = plots_root or (Path(info["plots"]).parent if home else "plots")
+    plots_root = plots_root or (plots.parent if home else "plots")
     prefix = name or info.get("prefix") or settings.env_id
     paths, handle = new_run_paths(models_root, plots_root, prefix, settings, checkpoint)
     return paths, handle, f"note: {why}, so this resume is a new run, {paths.models_dir} ({folder} stays as it is)"
@@ -777,6 +798,7 @@ class RunLog(Bookkeeping):
         figure = plot_rewards(self.rows, self.threshold, self.checkpoints, self.best_episode)
         atomic_write(self.paths.plot, figure.savefig)
         if self.signal is None:  # the run reached its end: the bar ends full
+            self.bar.update(run.env_steps - self.bar.n)
             self.bar.total = self.bar.n
 
     def close(self) -> None:
@@ -1241,12 +1263,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # Ctrl-C while playing or starting up: nothing to save
         return 130
     # The command that resumes: the interpreter (relative where shorter) and the script as this command ran them.
-    resume = command_line(shorter(sys.executable), sys.argv[0], "train", "--resume", log.last_checkpoint)
+    quiet = ["--quiet"] if args.quiet else []
+    resume = command_line(shorter(sys.executable), sys.argv[0], "train", *quiet, "--resume", log.last_checkpoint)
     again = f"continue with: {resume}"
     if log.save_error is not None:
-        print(f"error: could not write {log.save_error.filename} ({log.save_error.strerror}); the run's last good "
-              f"checkpoint is {log.last_checkpoint}", file=sys.stderr)  # fmt: skip
-        print(again if log.last_checkpoint else "no checkpoint was saved: train again once the disk has room")
+        kept = f"the run's last good checkpoint is {log.last_checkpoint}" if log.last_checkpoint else "no checkpoint"
+        print(f"error: could not write {log.save_error.filename} ({log.save_error.strerror}); {kept}", file=sys.stderr)
+        print(again if log.last_checkpoint else "train again once the disk has room")
         return 1
     if log.signal is not None:
         print(f"stopped by {signal.Signals(log.signal).name}: saved {log.last_checkpoint}, {log.paths.log} "

@@ -46,8 +46,10 @@ def check_files(folder: Path, stdout: str) -> str | None:
         return f"{last.name} holds {saved} rows, the CSV {len(rows)}"
     if not (folder / "p" / RUN / "rewards.png").stat().st_size:
         return "empty plot"
-    if [p for p in folder.rglob(".*") if p.name != ".lock"]:  # .lock: the run's lock file, kept
-        return f"temporary files left: {[p for p in folder.rglob('.*') if p.name != '.lock']}"
+    if [
+        p for p in folder.rglob(".*") if p.name not in (".lock", ".owner")
+    ]:  # the run's lock file and its plots folder's owner, kept
+        return f"temporary files left: {[p for p in folder.rglob('.*') if p.name not in ('.lock', '.owner')]}"
     return None
 
 

@@ -39,7 +39,7 @@ def test_train_writes_checkpoints_best_plot_and_log_and_each_command_is_a_run_of
     episodes = [int(r["episode"]) for r in rows if r["episode"]]  # not the final evaluation's row, if any
     assert episodes == list(range(1, len(episodes) + 1)) and len(rows) - len(episodes) <= 1
     assert any(r["eval_return"] for r in rows) and any(not r["eval_return"] for r in rows)
-    assert not [p for p in tmp_path.rglob(".*") if p.name != ".lock"]  # no temporary file left behind
+    assert not [p for p in tmp_path.rglob(".*") if p.name not in (".lock", dqn.OWNER)]  # no temporary file left behind
     # Nothing but our own lines: no TensorFlow start-up log, no traceback.
     assert "I0000" not in result.stderr and "absl" not in result.stderr and "Traceback" not in result.stderr
     assert "done: CartPole-v1_1" in result.stdout

@@ -103,6 +103,37 @@ def test_two_commands_on_one_run_the_second_is_refused_and_writes_nothing(tmp_pa
         first.kill() if first.poll() is None else None
 
 
+def test_a_second_command_is_refused_while_the_first_trains_and_moves_its_latest_on(tmp_path):
+    run = dqn.train_and_save(SHORT, tmp_path / "m", tmp_path / "p", progress=False).paths
+    command = [sys.executable, str(SCRIPT), "train", "--resume", str(run.models_dir), "--total-steps", "1000000",
+               "--episodes", "100000", "--checkpoint-every", "1", "--quiet"]  # fmt: skip
+    first = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=headless_env())
+    try:
+        assert first.stdout.readline().startswith("resuming CartPole-v1_1 at "), first.stderr.read()
+        latest = dqn.read_run_file(run.models_dir)["latest"]
+        while dqn.read_run_file(run.models_dir)["latest"] == latest:  # a checkpoint every episode: it moves on
+            assert first.poll() is None, first.stderr.read()
+        code, out, err = resume_lines([run.models_dir, "--total-steps", "2000000"])
+        assert code == 2 and len(err) == 1 and "in use" in err[0], (code, out, err)  # not a new run beside it
+        assert sorted(p.name for p in (tmp_path / "m").iterdir()) == ["CartPole-v1_1"]
+        first.send_signal(signal.SIGINT)
+        assert first.wait(timeout=120) == 130, first.stderr.read()
+    finally:
+        first.kill() if first.poll() is None else None
+
+
+def test_a_plots_folder_that_another_run_took_is_never_written_over(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    first = dqn.train_and_save(SHORT, "models", "plots", progress=False, name="col").paths
+    shutil.rmtree(first.plots_dir)  # deleted by hand; the next run numbered in these plots takes its name
+    second = dqn.train_and_save(SHORT, "m2", "plots", progress=False, name="col").paths
+    assert second.plots_dir.resolve() == first.plots_dir.resolve()
+    before = hashes(second.plots_dir)
+    code, out, err = resume_lines([first.models_dir, "--total-steps", "808"])
+    assert code == 0 and f"{first.plots_dir} holds another run's files" in out[0] and "new run" in out[0], (out, err)
+    assert hashes(second.plots_dir) == before
+
+
 def test_one_folder_spelled_two_ways_holds_both_halves_of_the_run(tmp_path, monkeypatch):
     result = run_cli("train", *TINY, "--models-dir", "runs", "--plots-dir", str(tmp_path / "runs"), cwd=tmp_path,
                      timeout=180)  # fmt: skip
