@@ -208,8 +208,10 @@ def test_a_signal_saves_everything_and_the_printed_line_resumes_the_run(tmp_path
     process, models, plots = start_training(prefix, cwd, tmp_path)
     process.send_signal(sig)
     again = check_stopped(process, sig, code, models, plots)
-    words = shlex.split(again)
-    assert words[1] == prefix[1] and words[2:4] == ["train", "--resume"], words  # the script as it was typed
+    words = [word for word in shlex.split(again) if word != "--quiet"]  # it carries --quiet on, as given
+    assert "--quiet" in again and words[1] == prefix[1] and words[2:4] == ["train", "--resume"], (
+        words
+    )  # the script as it was typed
     assert (cwd / words[4]).resolve() == (models / dqn.read_run_file(models)["latest"]).resolve()
     stopped_rows = read_log(plots)
     result = subprocess.run(["bash", "-c", again], cwd=cwd, capture_output=True, text=True, timeout=300,
