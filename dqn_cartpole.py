@@ -592,16 +592,19 @@ def new_run_paths(models_root, plots_root, prefix: str, settings: Settings, resu
     taken = [int(m[1]) for root in roots if root.is_dir() for p in root.iterdir() if (m := pattern.fullmatch(p.name))]
     made, handle = [], None  # what this command made: removed again if it cannot finish
     try:
-        for number in itertools.count(max(taken, default=0) + 1):
+        for number in itertools.count(max(taken, default=0) + 1):  # a run started beside this one took N: N + 1
             paths = RunPaths(roots[0] / f"{prefix}_{number}", roots[1] / f"{prefix}_{number}")
-            with contextlib.suppress(FileExistsError):  # a run that started beside this one took N: the next
+            with contextlib.suppress(FileExistsError):
                 paths.models_dir.mkdir(parents=True)
+                made = [paths.models_dir]
+                if paths.plots_dir.resolve() != paths.models_dir.resolve():  # unless both roots are one folder
+                    paths.plots_dir.mkdir(parents=True)  # fails if it exists: no other run's files are written over
+                    made.append(paths.plots_dir)
                 break
-        made.append(paths.models_dir)
+            for folder in made:  # N's plots folder is another run's: the models folder made for it goes
+                folder.rmdir()
+            made = []
         handle = lock(paths.models_dir)
-        if paths.plots_dir.resolve() != paths.models_dir.resolve():  # unless both roots are one folder
-            paths.plots_dir.mkdir(parents=True)  # fails if it exists: no other run's files are written over
-            made.append(paths.plots_dir)
         paths.write_run_file(folder=str(paths.models_dir.resolve()), plots=str(paths.plots_dir.resolve()),
                              prefix=prefix, latest=None, resumed_from=resumed_from and str(resumed_from),
                              settings=dataclasses.asdict(settings))  # fmt: skip
@@ -831,23 +834,26 @@ def train_and_save(config: Settings, models_dir=None, plots_dir=None, resume=Non
         tensorboard = record["tensorboard"] if tensorboard is None else tensorboard
     if tensorboard and importlib.util.find_spec("tensorboard") is None:
         raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard.")
-    if record is None:
-        (paths, handle), note, saved = new_run_paths(models_dir or "models", plots_dir or "plots",
-                                                     name or config.env_id, config), None, None  # fmt: skip
-    else:
-        paths, handle, note = resume_paths(Path(resume), config, models_dir, plots_dir, name)
-        saved, standing = record["log"], record["log"]["standing"]
-        if not note.startswith("resuming"):  # a new run: its best.keras and its checkpoints start afresh
-            fresh = dataclasses.asdict(Standing(screened_at=standing["screened_at"], solved_at=standing["solved_at"]))
-            saved = saved | {"checkpoints": [], "standing": fresh}
-    log = RunLog(config, paths, progress, bool(tensorboard), saved)
-    log.last_checkpoint = resume and Path(resume)  # until this run saves one of its own
+    caught, log, handle = [], None, None  # from here on, Ctrl-C or SIGTERM ends training after its step
 
-    def stop_after_this_step(signum, frame):  # Ctrl-C or SIGTERM: training ends after its step; the saves complete
-        log.signal, log.stop = log.signal or signum, True
+    def stop_after_this_step(signum, frame):  # and the saves complete, even where it came while folders were made
+        caught.append(signum)
+        if log is not None:
+            log.stop = True
 
     previous = {s: signal.signal(s, stop_after_this_step) for s in STOP_SIGNALS}
     try:
+        if record is None:
+            paths, handle = new_run_paths(models_dir or "models", plots_dir or "plots", name or config.env_id, config)
+            note, saved = None, None
+        else:
+            paths, handle, note = resume_paths(Path(resume), config, models_dir, plots_dir, name)
+            saved, standing = record["log"], record["log"]["standing"]
+            if not note.startswith("resuming"):  # a new run: its best.keras and its checkpoints start afresh
+                fresh = Standing(screened_at=standing["screened_at"], solved_at=standing["solved_at"])
+                saved = saved | {"checkpoints": [], "standing": dataclasses.asdict(fresh)}
+        log = RunLog(config, paths, progress, bool(tensorboard), saved)
+        log.last_checkpoint, log.stop = resume and Path(resume), bool(caught)  # until it saves one of its own
         if note:
             log.say(note)
         run = new_run(config)
@@ -857,17 +863,21 @@ def train_and_save(config: Settings, models_dir=None, plots_dir=None, resume=Non
         for s in STOP_SIGNALS:
             signal.signal(s, signal.SIG_IGN)  # the saves that follow finish, whatever comes
         ended = run.env_steps >= config.total_steps or run.episodes >= config.episodes
-        if ended or config.early_stop and log.solved_step:
-            log.signal = None  # a signal after the last step: the run had ended, and it finishes as usual
+        if caught and not (ended or config.early_stop and log.solved_step):  # one after the last step changes nothing
+            log.signal = caught[0]
         log.finish(run)
         run.envs.close()
     except OSError as error:  # a full disk, a folder made read-only or replaced by a file
+        if log is None:
+            raise
         log.save_error = error
     finally:
         for s, old in previous.items():
             signal.signal(s, old)
-        handle.close()
-        log.close()
+        if handle is not None:
+            handle.close()
+        if log is not None:
+            log.close()
     return log
 
 

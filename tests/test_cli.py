@@ -146,7 +146,8 @@ def virtual_display():
 
 
 def test_play_human_opens_a_window_where_there_is_a_display(virtual_display):
-    env = headless_env() | {"DISPLAY": virtual_display}
+    # No SDL_VIDEODRIVER=dummy either: an earlier GIF in this process sets it for off-screen frames.
+    env = {k: v for k, v in headless_env().items() if k != "SDL_VIDEODRIVER"} | {"DISPLAY": virtual_display}
     command = [sys.executable, str(SCRIPT), "play", str(SHIPPED), "--human", "--episodes", "2", "--max-steps", "100"]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     windows = set()
