@@ -582,6 +582,9 @@ def lock(folder: Path):
                          "into a new run with --name NAME.") from None  # fmt: skip
 
 
+OWNER = ".owner"  # in a run's plots folder: the models folder of the run it belongs to
+
+
 def new_run_paths(models_root, plots_root, prefix: str, settings: Settings, resumed_from=None):
     """Claim the next free PREFIX_N in both roots, a run of its own whatever else is there: its paths and its lock."""
     roots, pattern = [Path(models_root), Path(plots_root)], re.compile(re.escape(prefix) + r"_(\d+)")
@@ -620,9 +623,6 @@ def new_run_paths(models_root, plots_root, prefix: str, settings: Settings, resu
                 folder.rmdir()
         why = error.strerror if isinstance(error, OSError) else error
         raise ValueError(f"cannot make the run's folders in {models_root} and {plots_root} ({why}).") from None
-
-
-OWNER = ".owner"  # in a run's plots folder: the models folder of the run it belongs to
 
 
 def resume_paths(checkpoint: Path, settings: Settings, models_root, plots_root, name: str | None):
