@@ -691,19 +691,20 @@ class RunLog(Bookkeeping):
 
     best_episode = property(lambda self: self.standing.best_episode)
     solved_step = property(lambda self: self.standing.solved_at)
+    seconds = property(lambda self: time.perf_counter() - self.started)  # of this run, its resumes included
 
     def state(self, run: Run) -> dict:
         """What resuming needs to carry the log on (JSON)."""
         return {"rows": self.rows, "checkpoints": self.checkpoints, "standing": dataclasses.asdict(self.standing),
                 "next_eval": self.next_eval, "last_eval_step": self.last_eval_step,
-                "wall_seconds": time.perf_counter() - self.started, "env_steps": run.env_steps}  # fmt: skip
+                "wall_seconds": self.seconds, "env_steps": run.env_steps}  # fmt: skip
 
     def say(self, line: str) -> None:
         self.bar.write(line)
         sys.stdout.flush()
 
     def episodes_finished(self, run: Run, returns: np.ndarray, lengths: np.ndarray, epsilon: float) -> None:
-        first, seconds = run.episodes - len(returns) + 1, time.perf_counter() - self.started
+        first, seconds = run.episodes - len(returns) + 1, self.seconds
         super().episodes_finished(run, returns, lengths, epsilon)  # the returns, as Part 1 keeps them
         for episode, episode_return, length in zip(range(first, run.episodes + 1), returns, lengths):
             self.rows.append(self.row(run, episode=episode, **{"return": float(episode_return)}, length=int(length),
@@ -726,7 +727,7 @@ class RunLog(Bookkeeping):
     def row(self, run: Run, **fields) -> dict:
         """A CSV row at this env step; one holding only an evaluation leaves the episode's fields empty."""
         loss, mean_q = ("" if math.isnan(v) else round(v, 5) for v in (run.loss, run.mean_q))
-        seconds = round(time.perf_counter() - self.started, 3)
+        seconds = round(self.seconds, 3)
         return {name: "" for name in LOG_FIELDS} | fields | {
             "env_steps": run.env_steps, "loss": loss, "mean_q": mean_q, "wall_seconds": seconds}  # fmt: skip
 
@@ -759,7 +760,7 @@ class RunLog(Bookkeeping):
         self.stop = self.stop or verdict.stop
         if verdict.solved:
             self.say(f"solved: check over {of}: mean return {check:.1f} >= {self.threshold:g} {where}, "
-                     f"{time.perf_counter() - self.started:.1f} s of training")  # fmt: skip
+                     f"{self.seconds:.1f} s of training")  # fmt: skip
             self.say("stopping" if self.stop else f"training on with learning rate {config.solved_learning_rate:g}, "
                      f"target tau {config.solved_target_tau:g}")  # fmt: skip
             self.slow_down(run)
