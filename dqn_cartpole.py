@@ -6,9 +6,9 @@
     python dqn_cartpole.py play --random              # the random agent, for comparison
 
 Read Part 1 after the notebook: the algorithm, in the notebook's order, runnable on its own as
-`train(new_run(Config()))`; "New here" marks what the notebook did not show. Part 2 is
-reference: evaluation, a run's folders, checkpoints and resume, the log and plot, play and the
-command line. The plumbing block below the imports is reference too.
+`train(new_run(Config()))`. Part 2 is reference: evaluation, a run's folders, checkpoints and
+resume, the log and plot, play and the command line. The plumbing block below the imports
+(`compiled`) is reference too.
 """
 
 from __future__ import annotations
@@ -79,7 +79,6 @@ def compiled(function):
 
 # Configuration: every hyperparameter, described by the string under it, and each also a flag (--target-tau for
 # target_tau); the notebook's §14 sets them beside the article's.
-# New here: not shown in the notebook.
 @dataclasses.dataclass
 class Config:
     env_id: str = "CartPole-v1"
@@ -201,15 +200,14 @@ class ReplayMemory:
         if batch_size > len(self):
             raise ValueError(f"cannot sample {batch_size} transitions from a memory holding {len(self)}.")
         picks = np.concatenate([self.rng.choice(len(self), batch_size, replace=False) for _ in range(num_batches)])
-        picked = (self.transitions[i] for i in picks)
-        states, actions, next_states, rewards, terminated = zip(*picked)  # five tuples, one per field
-        shape = (num_batches, batch_size)  # and a last axis of 4 for the states: -1 below
+        picked = [self.transitions[i] for i in picks]  # the mini-batches' transitions, one batch after another
+        shape = (num_batches, batch_size)  # each field's array is cut into one row per mini-batch
         return Batch(
-            states=np.array(states).reshape(*shape, -1),
-            actions=np.array(actions, np.int32).reshape(shape),
-            next_states=np.array(next_states).reshape(*shape, -1),
-            rewards=np.array(rewards, np.float32).reshape(shape),
-            terminated=np.array(terminated, np.float32).reshape(shape),
+            states=np.array([t.state for t in picked]).reshape(*shape, -1),  # -1: the state's own 4 numbers
+            actions=np.array([t.action for t in picked], np.int32).reshape(shape),
+            next_states=np.array([t.next_state for t in picked]).reshape(*shape, -1),
+            rewards=np.array([t.reward for t in picked], np.float32).reshape(shape),
+            terminated=np.array([t.terminated for t in picked], np.float32).reshape(shape),
         )
 
 

@@ -146,23 +146,15 @@ def part_1_pieces_not_shown(shown: str) -> set[str]:
     return missing
 
 
-def test_the_notebook_names_what_part_1_holds_that_it_did_not_show():
-    """At the break the learner is sent to Part 1 with a list of what is new there: the list must be the truth."""
+def test_part_1_holds_nothing_the_notebook_did_not_show():
+    """The break sends the learner to Part 1 saying nothing there is new: every piece's source was shown, and
+    Config (too long to show) field by field in §14's table, whose outputs must name each of its fields."""
     notebook = nbformat.read(NOTEBOOK, as_version=4)
-    outputs = outputs_of(notebook)
-    pointer = next(cell.source for cell in notebook.cells if "New to you there:" in cell.source)
-    listed = pointer.split("New to you there:")[1].split("The plumbing")[0]
-    named = set(listed.split("`")[1::2])
-    assert named == part_1_pieces_not_shown("\n".join(displayed_sources(outputs)))
-
-
-def test_part_1_marks_new_here_exactly_the_pieces_the_notebook_did_not_show():
-    """A reader of Part 1 after the notebook reads the marked pieces and skims the rest."""
-    lines = SCRIPT.read_text().splitlines()
-    marked = set()
-    for name, _, node in part_1_pieces():
-        start = min([d.lineno for d in node.decorator_list] + [node.lineno])  # the first decorator or the def
-        if lines[start - 2].strip() == "# New here: not shown in the notebook.":
-            marked.add(name)
-    shown = "\n".join(displayed_sources(outputs_of(nbformat.read(NOTEBOOK, as_version=4))))
-    assert marked == part_1_pieces_not_shown(shown) and len(part_1_pieces()) > 10
+    assert part_1_pieces_not_shown("\n".join(displayed_sources(outputs_of(notebook)))) == {"Config"}
+    table = next(cell for cell in notebook.cells if cell.cell_type == "code" and "explained_in" in cell.source)
+    shown = "".join(o.get("text", "") + o.get("data", {}).get("text/markdown", "") for o in table.outputs)
+    config = next(node for name, _, node in part_1_pieces() if name == "Config")
+    fields = [statement.target.id for statement in config.body if isinstance(statement, ast.AnnAssign)]
+    assert len(fields) > 15 and not [name for name in fields if name not in shown]
+    pointer = next(cell.source for cell in notebook.cells if "Nothing there is new to you" in cell.source)
+    assert "`Config`" in pointer and "§14" in pointer
