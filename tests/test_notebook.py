@@ -2,6 +2,7 @@
 
 import ast
 import os
+import re
 import shutil
 
 import nbformat
@@ -155,6 +156,7 @@ def test_part_1_holds_nothing_the_notebook_did_not_show():
     shown = "".join(o.get("text", "") + o.get("data", {}).get("text/markdown", "") for o in table.outputs)
     config = next(node for name, _, node in part_1_pieces() if name == "Config")
     fields = [statement.target.id for statement in config.body if isinstance(statement, ast.AnnAssign)]
-    assert len(fields) > 15 and not [name for name in fields if name not in shown]
+    named = set(re.findall(r"\w+", shown))  # whole words: `episodes` is not found inside `eval_episodes`
+    assert len(fields) > 15 and not [name for name in fields if name not in named]
     pointer = next(cell.source for cell in notebook.cells if "Nothing there is new to you" in cell.source)
     assert "`Config`" in pointer and "§14" in pointer
