@@ -62,15 +62,35 @@ SETTINGS = {
     "d16x8-lr3e-4-tau0.01": [*D16, "--solved-learning-rate", "3e-4", "--solved-target-tau", "0.01"],
     "d16x8-lr5e-4-tau0.01": [*D16, "--solved-learning-rate", "5e-4", "--solved-target-tau", "0.01"],
 }
+# Issue 37's candidates: new ingredients on top of the defaults of 8869e84 (d16x8-mid), not of BEFORE. NOSLOW: no
+# post-check switch (the solved_* rates equal the rates before the check).
+NOSLOW = ["--solved-learning-rate", "1e-3", "--solved-target-tau", "0.02"]
+SLOWER = ["--solved-learning-rate", "1e-4", "--solved-target-tau", "0.002"]
+ON_DEFAULTS = {
+    "n3": ["--n-step", "3"],
+    "n3-ln": ["--n-step", "3", "--layer-norm"],
+    "n3-ln-slower": ["--n-step", "3", "--layer-norm", "--solved-learning-rate", "1e-4", "--solved-target-tau", "0.002"],
+    "ln": ["--layer-norm"],
+    "n3-ln-noslow": ["--n-step", "3", "--layer-norm", *NOSLOW],
+    "n3-ln-mem50k": ["--n-step", "3", "--layer-norm", "--memory-size", "50000"],
+    "n3-ln-dueling": ["--n-step", "3", "--layer-norm", "--dueling"],
+    "falls": ["--keep-falls", "1000"],
+    "n3-ln-falls": ["--n-step", "3", "--layer-norm", "--keep-falls", "1000"],
+    "n3-ln-dueling-slower": ["--n-step", "3", "--layer-norm", "--dueling", *SLOWER],
+    "n3-ln-falls-slower": ["--n-step", "3", "--layer-norm", "--keep-falls", "1000", *SLOWER],
+    "n3-ln-mem50k-slower": ["--n-step", "3", "--layer-norm", "--memory-size", "50000", *SLOWER],
+}
 
 
 def drive(stay: int, train_args: list[str]) -> int:
     """Run `train TRAIN_ARGS` in this process, ending it `stay` env steps after the first passed check."""
 
     class StayThenStop(dqn.RunLog):
-        def pass_check(self, run, screen, check):
-            super().pass_check(run, screen, check)
-            self.config.total_steps = run.env_steps + stay  # the loop reads run.config, this same object
+        def evaluate(self, run):
+            solved_before = self.standing.solved_at is not None
+            super().evaluate(run)
+            if not solved_before and self.standing.solved_at is not None:  # this evaluation passed the check
+                self.config.total_steps = run.env_steps + stay  # the loop reads run.config, this same object
 
     dqn.RunLog = StayThenStop  # what train_and_save builds
     return dqn.main(["train", *train_args])
@@ -119,7 +139,9 @@ def summary(results: list[dict]) -> dict:
 
 def shown(name: str, flags: list[str]) -> str:
     """A setting's flags as the tables show them: its own, on top of BEFORE unless it is today's defaults."""
-    return "(today's defaults)" if name == "defaults" else " ".join(["BEFORE", *flags])
+    if name == "defaults":
+        return "(today's defaults)"
+    return " ".join(["BEFORE" if name in SETTINGS else "DEFAULTS", *flags])
 
 
 def setting_table(name: str, flags: list[str], results: list[dict]) -> str:
@@ -153,6 +175,8 @@ def parse_setting(text: str) -> tuple[str, list[str]]:
         return name, flags.split()
     if name == "defaults":
         return name, []
+    if name in ON_DEFAULTS:
+        return name, ON_DEFAULTS[name]
     if name not in SETTINGS:
         raise SystemExit(f"unknown setting {name!r}: defaults, one of {', '.join(SETTINGS)}, or NAME=FLAGS")
     return name, SETTINGS[name]
@@ -180,7 +204,7 @@ def main() -> None:
     for name, flags in map(parse_setting, args.settings):
         results = []
         for seed in args.seeds:
-            base = [] if name == "defaults" else BEFORE  # NAME=FLAGS too is measured against BEFORE
+            base = BEFORE if name in SETTINGS else []  # NAME=FLAGS and ON_DEFAULTS: on today's defaults
             results.append(run_seed([*base, *flags], seed, args.stay, args.give_up))
             say(f"- {name}: {describe(results[-1])}")
         all_results[name] = (flags, results)

@@ -75,3 +75,52 @@ def test_sampling_more_than_is_stored_is_a_clear_error():
 def test_the_same_seed_samples_the_same_batch():
     a, b = filled(100, 50).sample(16), filled(100, 50).sample(16)
     np.testing.assert_array_equal(a.rewards, b.rewards)
+
+
+def episode(memory: ReplayMemory, length: int, end: str, env: int = 0) -> None:
+    """One env's episode of `length` steps with reward 1 each, states 0, 1, ..., ending as `end` says."""
+    for i in range(length):
+        last = i == length - 1
+        memory.store_step(env, [i] * 4, i % 2, [i + 1] * 4, 1.0, last and end == "fall", last and end == "limit")
+
+
+def stored(memory: ReplayMemory) -> list[tuple]:
+    return [(int(t.state[0]), int(t.next_state[0]), t.reward, t.terminated, t.steps) for t in memory.transitions]
+
+
+def test_an_n_step_transition_sums_n_discounted_rewards_and_jumps_n_states():
+    memory = ReplayMemory(100, n_step=3, gamma=0.5)
+    episode(memory, 5, end="fall")
+    # Worked by hand: 1 + 0.5 + 0.25 = 1.75 over three steps; the episode's last two are stored when it falls,
+    # with the rewards that are left, all as terminal: nothing is bootstrapped past a fall.
+    assert stored(memory) == [(0, 3, 1.75, False, 3), (1, 4, 1.75, False, 3), (2, 5, 1.75, True, 3),
+                              (3, 5, 1.5, True, 2), (4, 5, 1.0, True, 1)]  # fmt: skip
+
+
+def test_at_a_time_limit_the_last_n_step_transitions_still_bootstrap():
+    memory = ReplayMemory(100, n_step=3, gamma=0.5)
+    episode(memory, 4, end="limit")
+    assert stored(memory) == [(0, 3, 1.75, False, 3), (1, 4, 1.75, False, 3), (2, 4, 1.5, False, 2),
+                              (3, 4, 1.0, False, 1)]  # fmt: skip
+
+
+def test_each_env_keeps_its_own_window_and_one_step_stores_at_once():
+    memory = ReplayMemory(100, n_step=2, gamma=1.0, num_envs=2)
+    memory.store_step(0, [0] * 4, 0, [1] * 4, 1.0, False, False)
+    memory.store_step(1, [10] * 4, 0, [11] * 4, 1.0, False, False)
+    assert len(memory) == 0  # each window waits for its env's next reward
+    memory.store_step(1, [11] * 4, 0, [12] * 4, 1.0, False, False)
+    assert stored(memory) == [(10, 12, 2.0, False, 2)]
+    one_step = ReplayMemory(100)
+    one_step.store_step(0, [0] * 4, 0, [1] * 4, 1.0, False, False)
+    assert stored(one_step) == [(0, 1, 1.0, False, 1)]
+
+
+def test_a_fall_that_the_memory_evicts_is_kept_in_the_falls_memory():
+    memory = ReplayMemory(3, seed=0, falls=2)
+    for i in range(8):  # states 0, 3 and 6 end in a fall (transition(i): i % 3 == 0)
+        memory.store(*transition(i))
+    assert [int(t.state[0]) for t in memory.transitions] == [5, 6, 7]
+    assert [int(t.state[0]) for t in memory.falls] == [0, 3]  # 1, 2 and 4 went; the last two evicted falls stay
+    assert len(memory) == 5 and set(memory.sample(5).rewards.ravel()) == {0.0, 3.0, 5.0, 6.0, 7.0}
+    assert not filled(3, 8).falls  # by default nothing is kept
