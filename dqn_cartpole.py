@@ -97,18 +97,10 @@ class Config:
     """Adam's learning rate (the article's: 0.01)."""
     gamma: float = 0.99
     """Discount factor of future rewards (the article's: 0.95)."""
-    n_step: int = 1
-    """Rewards each target sums before it bootstraps: r + gamma r' + ... + gamma^n Q(s_n, a') (the article's: 1)."""
-    dueling: bool = False
-    """Dueling head: Q(s, a) = V(s) + A(s, a) - mean over a of A(s, a)."""
-    layer_norm: bool = False
-    """LayerNormalization after each hidden Dense layer, before its relu."""
     double_dqn: bool = True
     """Double DQN: the online network picks the next action, the target network scores it."""
     memory_size: int = 10_000
     """Replay memory capacity; once full, each new transition evicts the oldest."""
-    keep_falls: int = 0
-    """Evicted transitions that ended in a fall are kept in a second memory of this many, sampled with the rest."""
     batch_size: int = 128
     """Transitions per gradient step (the article's: 16)."""
     learning_starts: int = 1000
@@ -137,20 +129,13 @@ class Config:
 
 # The Q-network (notebook §3): a state in, one Q-value per action out, so a single forward pass scores
 # every action (the architecture of the Atari DQN paper).
-def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128), dueling=False, layer_norm=False):
+def build_q_network(obs_dim: int, n_actions: int, hidden_units=(128, 128)) -> keras.Model:
     """An MLP from an observation to a linear Q-value for each action (hidden_units=(): Q linear in the state)."""
     inputs = keras.Input(shape=(obs_dim,), name="state")
     x = inputs
     for i, units in enumerate(hidden_units):
-        x = layers.Dense(units, name=f"hidden_{i}")(x)
-        x = layers.LayerNormalization(name=f"norm_{i}")(x) if layer_norm else x
-        x = layers.Activation("relu")(x)
-    if dueling:
-        value, advantage = layers.Dense(1, name="value")(x), layers.Dense(n_actions, name="advantage")(x)
-        q = value + advantage - keras.ops.mean(advantage, axis=-1, keepdims=True)
-    else:
-        q = layers.Dense(n_actions, name="q_values")(x)
-    return keras.Model(inputs, q, name="q_network")
+        x = layers.Dense(units, activation="relu", name=f"hidden_{i}")(x)
+    return keras.Model(inputs, layers.Dense(n_actions, name="q_values")(x), name="q_network")
 
 
 def greedy_policy(q_network: keras.Model):
@@ -186,7 +171,6 @@ class Transition(NamedTuple):
     next_state: np.ndarray
     reward: float
     terminated: bool  # the article's `done`: a real end (the pole fell or the cart left the track), not a time limit
-    steps: int = 1  # env steps from state to next_state: reward sums that many, discounted
 
 
 class Batch(NamedTuple):  # transitions by field: sample stacks (num_batches, batch_size, ...); td_loss takes one
@@ -195,44 +179,28 @@ class Batch(NamedTuple):  # transitions by field: sample stacks (num_batches, ba
     next_states: np.ndarray
     rewards: np.ndarray
     terminated: np.ndarray
-    steps: np.ndarray
 
 
 class ReplayMemory:
     """The last `capacity` transitions, in a collections.deque that evicts the oldest."""
 
-    def __init__(self, capacity: int, seed=None, n_step: int = 1, gamma: float = 0.99, num_envs: int = 1, falls=0):
+    def __init__(self, capacity: int, seed=None):
         self.transitions: deque[Transition] = deque(maxlen=capacity)
-        self.falls: deque[Transition] = deque(maxlen=falls)  # evicted transitions that ended in a fall
         self.rng = np.random.default_rng(seed)
-        self.n_step, self.gamma = n_step, gamma
-        self.windows = [deque() for _ in range(num_envs)]  # each env's last steps, not yet stored
 
     def __len__(self) -> int:
-        return len(self.transitions) + len(self.falls)
+        return len(self.transitions)
 
-    def store(self, state, action, next_state, reward, terminated, steps=1) -> None:
+    def store(self, state, action, next_state, reward, terminated) -> None:
         state, next_state = np.asarray(state, np.float32), np.asarray(next_state, np.float32)
-        if self.falls.maxlen and len(self.transitions) == self.transitions.maxlen and self.transitions[0].terminated:
-            self.falls.append(self.transitions[0])  # about to be evicted
-        self.transitions.append(Transition(state, int(action), next_state, float(reward), bool(terminated), int(steps)))
-
-    def store_step(self, env: int, state, action, next_state, reward, terminated, truncated) -> None:
-        """One env's step: with n_step > 1, stored once the next n-1 rewards are known (or its episode ended)."""
-        window = self.windows[env]
-        window.append((state, action, reward))
-        while window and (len(window) == self.n_step or terminated or truncated):
-            ret = sum(self.gamma**k * r for k, (_, _, r) in enumerate(window))
-            self.store(window[0][0], window[0][1], next_state, ret, terminated, len(window))
-            window.popleft()
+        self.transitions.append(Transition(state, int(action), next_state, float(reward), bool(terminated)))
 
     def sample(self, batch_size: int, num_batches: int = 1) -> Batch:
         """`num_batches` mini-batches of distinct transitions each (as random.sample draws), stacked."""
         if batch_size > len(self):
             raise ValueError(f"cannot sample {batch_size} transitions from a memory holding {len(self)}.")
         picks = np.concatenate([self.rng.choice(len(self), batch_size, replace=False) for _ in range(num_batches)])
-        n = len(self.transitions)
-        picked = [self.transitions[i] if i < n else self.falls[i - n] for i in picks]  # one batch after another
+        picked = [self.transitions[i] for i in picks]  # the mini-batches' transitions, one batch after another
         shape = (num_batches, batch_size)  # each field's array is cut into one row per mini-batch
         return Batch(
             states=np.array([t.state for t in picked]).reshape(*shape, -1),  # -1: the state's own 4 numbers
@@ -240,12 +208,11 @@ class ReplayMemory:
             next_states=np.array([t.next_state for t in picked]).reshape(*shape, -1),
             rewards=np.array([t.reward for t in picked], np.float32).reshape(shape),
             terminated=np.array([t.terminated for t in picked], np.float32).reshape(shape),
-            steps=np.array([t.steps for t in picked], np.float32).reshape(shape),
         )
 
 
 # The TD target (notebook §6): regress Q(s, a) towards r + gamma * Q_target(s', a'), a' a network's best next action.
-def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=None, steps=1.0):
+def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=None):
     """r + gamma * Q_target(s', a'), the bootstrap term dropped only where s' is terminal (a time limit is not).
 
     Plain DQN picks a' = argmax Q_target(s', .); given `next_q_online`, Double DQN picks it by the online network.
@@ -253,7 +220,7 @@ def td_targets(rewards, terminated, next_q_target, gamma: float, next_q_online=N
     chooser = next_q_target if next_q_online is None else next_q_online
     next_actions = tf.argmax(chooser, axis=-1, output_type=tf.int32)
     next_values = tf.gather(next_q_target, next_actions, batch_dims=1)  # row i: next_q_target[i, next_actions[i]]
-    return rewards + gamma**steps * next_values * (1.0 - terminated)
+    return rewards + gamma * next_values * (1.0 - terminated)
 
 
 # The update (notebook §7): the loss, a gradient step, the target network's update; K steps per call (§11).
@@ -262,9 +229,8 @@ class DQN:
 
     def __init__(self, obs_dim: int, n_actions: int, config: Config):
         self.config, self.n_actions = config, n_actions
-        shape = (config.hidden_units, config.dueling, config.layer_norm)
-        self.q_network = build_q_network(obs_dim, n_actions, *shape)
-        self.target_network = build_q_network(obs_dim, n_actions, *shape)
+        self.q_network = build_q_network(obs_dim, n_actions, config.hidden_units)
+        self.target_network = build_q_network(obs_dim, n_actions, config.hidden_units)
         self.target_network.set_weights(self.q_network.get_weights())
         self.tau = tf.Variable(config.target_tau, trainable=False)  # a variable: can be changed after compiling
         clip = None if math.isinf(config.max_grad_norm) else config.max_grad_norm
@@ -279,7 +245,7 @@ class DQN:
         """The loss between Q(s, a) of the actions taken and their TD targets."""
         next_q = self.target_network(batch.next_states)
         next_q_online = self.q_network(batch.next_states) if self.config.double_dqn else None
-        targets = td_targets(batch.rewards, batch.terminated, next_q, self.config.gamma, next_q_online, batch.steps)
+        targets = td_targets(batch.rewards, batch.terminated, next_q, self.config.gamma, next_q_online)
         targets = tf.stop_gradient(targets)  # a fixed label, as in supervised learning: no gradient flows into it
         # Row i's Q-value of the action it took, q[i, actions[i]], is the one regressed: the article got
         # nearly the same by overwriting that entry of predict's output with the target and fitting them all.
@@ -299,18 +265,17 @@ class DQN:
         for target, online in zip(self.target_network.weights, self.q_network.weights):
             target.assign(self.tau * online + (1.0 - self.tau) * target)
 
-    def _gradient_steps(self, states, actions, next_states, rewards, terminated, steps):
+    def _gradient_steps(self, states, actions, next_states, rewards, terminated):
         """A gradient step for each of K mini-batches, stacked: every argument has a leading axis of K."""
-        count, total_loss = tf.shape(rewards)[0], tf.constant(0.0)
-        for k in tf.range(count):  # compiled as one loop in the graph: read it as a Python for
-            batch = Batch(states[k], actions[k], next_states[k], rewards[k], terminated[k], steps[k])
-            total_loss += self.gradient_step(batch)
+        steps, total_loss = tf.shape(rewards)[0], tf.constant(0.0)
+        for k in tf.range(steps):  # compiled as one loop in the graph: read it as a Python for
+            total_loss += self.gradient_step(Batch(states[k], actions[k], next_states[k], rewards[k], terminated[k]))
         mean_q = tf.reduce_mean(tf.reduce_max(self.q_network(states[-1]), axis=-1))
-        return total_loss / tf.cast(count, tf.float32), mean_q
+        return total_loss / tf.cast(steps, tf.float32), mean_q
 
     def learn(self, stacked: Batch) -> tuple[float, float]:
         """One compiled call: a gradient step per mini-batch. Returns the mean TD loss and the last one's mean max Q."""
-        loss, mean_q = self._learn(*stacked)  # Batch's six fields: the six arguments above
+        loss, mean_q = self._learn(*stacked)  # Batch's five fields: the five arguments above
         return float(loss), float(mean_q)
 
 
@@ -357,7 +322,7 @@ def new_run(config: Config) -> Run:
     envs = make_envs(config.env_id, config.num_envs)
     agent = DQN(envs.single_observation_space.shape[0], int(envs.single_action_space.n), config)
     states, _ = envs.reset(seed=env_starts.generate_state(config.num_envs).tolist())  # one seed per env
-    memory = ReplayMemory(config.memory_size, replay, config.n_step, config.gamma, config.num_envs, config.keep_falls)
+    memory = ReplayMemory(config.memory_size, seed=replay)
     return Run(config, envs, agent, memory, np.random.default_rng(exploration), states)
 
 
@@ -381,9 +346,8 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
         actions = select_actions(run.agent, run.states, epsilon, run.rng)
         next_states, rewards, terminated, truncated, info = run.envs.step(actions)
         # Store `terminated`, not `terminated or truncated`: see td_targets.
-        steps = zip(run.states, actions, final_observations(next_states, info), rewards, terminated, truncated)
-        for env, step in enumerate(steps):
-            run.memory.store_step(env, *step)
+        for transition in zip(run.states, actions, final_observations(next_states, info), rewards, terminated):
+            run.memory.store(*transition)
         run.states = next_states  # where an episode ended, already the next episode's first observation
         run.env_steps += config.num_envs
         # Learn once per train_every env steps (a multiple of num_envs: 16 = every second step of the 8 envs).
@@ -961,11 +925,9 @@ def save_checkpoint(path: Path, run: Run, log_state: dict, tensorboard: bool) ->
     agent, memory, envs = run.agent, run.memory, run.envs.unwrapped.envs
     arrays = {f"target_{i}": w for i, w in enumerate(agent.target_network.get_weights())}
     arrays |= {f"optimizer_{i}": v.numpy() for i, v in enumerate(agent.optimizer.variables)}
-    dtypes = (np.float32, np.int32, np.float32, np.float32, bool, np.int32)  # those of a sampled Batch
-    for kept, transitions in (("memory", memory.transitions), ("falls", memory.falls)):
-        columns = zip(*transitions) if transitions else [[]] * len(dtypes)
-        arrays |= {f"{kept}_{name}": np.array(c, d) for name, c, d in zip(Transition._fields, columns, dtypes)}
-    windows = [[[np.asarray(s).tolist(), int(a), float(r)] for s, a, r in window] for window in memory.windows]
+    columns = zip(*memory.transitions) if memory.transitions else [[]] * 5
+    dtypes = (np.float32, np.int32, np.float32, np.float32, bool)  # those of a sampled Batch
+    arrays |= {f"memory_{name}": np.array(c, d) for name, c, d in zip(Transition._fields, columns, dtypes)}
     # Each env's episode in progress: classic-control envs keep their physics in `.state` (Box2D's keep it elsewhere,
     # and their episodes restart on resume), its random stream, and the return and length so far.
     episodes = [{"state": env.unwrapped.state.tolist(), "rng": env.unwrapped.np_random.bit_generator.state,
@@ -975,7 +937,7 @@ def save_checkpoint(path: Path, run: Run, log_state: dict, tensorboard: bool) ->
     record = {"config": dataclasses.asdict(run.config), "tensorboard": tensorboard, "env_steps": run.env_steps,
               "episodes": run.episodes, "loss": run.loss, "mean_q": run.mean_q, "log": log_state,
               "exploration_rng": run.rng.bit_generator.state, "replay_rng": memory.rng.bit_generator.state,
-              "windows": windows, "envs": episodes if len(episodes) == len(envs) else None}  # fmt: skip
+              "envs": episodes if len(episodes) == len(envs) else None}  # fmt: skip
     arrays |= {"observations": run.states, "record": np.array(json.dumps(record))}
     atomic_write(state_path(path), lambda tmp: np.savez(open(tmp, "wb"), **arrays))  # noqa: SIM115
     atomic_write(path, agent.q_network.save)
@@ -1008,12 +970,8 @@ def resume_run(run: Run, log: RunLog, checkpoint: Path, arrays: dict[str, np.nda
         for i, variable in enumerate(agent.optimizer.variables):
             if variable is not agent.optimizer.learning_rate:  # the settings' rate (slow_down, below)
                 variable.assign(arrays[f"optimizer_{i}"])
-        memory = run.memory
-        for kept, store in (("memory", memory.store), ("falls", lambda *t: memory.falls.append(Transition(*t)))):
-            for transition in zip(*(arrays[f"{kept}_{name}"] for name in Transition._fields)):
-                store(*transition)
-        for window, saved in zip(run.memory.windows, record["windows"], strict=True):
-            window.extend((np.array(s, np.float32), a, r) for s, a, r in saved)
+        for transition in zip(*(arrays[f"memory_{name}"] for name in Transition._fields)):
+            run.memory.store(*transition)
         run.rng.bit_generator.state = record["exploration_rng"]
         run.memory.rng.bit_generator.state = record["replay_rng"]
         run.env_steps, run.episodes, run.loss, run.mean_q = (record[k] for k in ("env_steps", "episodes", "loss",

@@ -15,7 +15,10 @@ per setting and a frontier table of all of them. Not a test: pytest does not col
 Every setting in SETTINGS is the defaults of commit bb9b2db (BEFORE: plain DQN, 4 gradient steps
 every 8 env steps, after the check learning rate 1e-4 and tau 0.002) plus its own flags, as it was
 measured when the present defaults were chosen; "defaults" is the script's defaults as they are now
-(d16x8-mid). The whole frontier, all settings on seeds 0-9, takes about 2 hours on one core.
+(d16x8-mid), and NAME=FLAGS measures FLAGS on top of them. The whole frontier, all settings on seeds
+0-9, takes about 2 hours on one core. Issue 37's new ingredients (n-step returns, LayerNorm, a dueling
+head, a memory that keeps its falls) were measured at commit d83cfb4, where their flags exist:
+`git checkout d83cfb4 -- dqn_cartpole.py`, then NAME=FLAGS with the flags tests/README.md gives.
 """
 
 import argparse
@@ -30,9 +33,10 @@ from benchmark import RUN, SOLVED, dqn, evaluations, read_log, staying_solved  #
 
 THRESHOLD = 475  # CartPole-v1's reward threshold
 
-# name -> extra `train` flags: the settings measured so far (sweep_results.md has their figures). A setting not
-# here can be given on the command line as NAME=FLAGS. D16: Double DQN, 8 gradient steps per call every 16 env steps
-# (the default's ratio in half the calls); S500: Double DQN learning from 500 transitions on.
+# name -> extra `train` flags on top of BEFORE: the settings measured when today's defaults were chosen
+# (tests/README.md has their figures). NAME=FLAGS on the command line measures FLAGS on today's defaults.
+# D16: Double DQN, 8 gradient steps per call every 16 env steps (the default's ratio in half the calls);
+# S500: Double DQN learning from 500 transitions on.
 D16 = ["--double-dqn", "--train-every", "16", "--steps-per-execution", "8"]
 BEFORE = ["--no-double-dqn", "--train-every", "8", "--steps-per-execution", "4", "--solved-learning-rate", "1e-4",
           "--solved-target-tau", "0.002"]  # fmt: skip
@@ -61,24 +65,6 @@ SETTINGS = {
     "d16x8-lr3e-4-tau0.0075": [*D16, "--solved-learning-rate", "3e-4", "--solved-target-tau", "0.0075"],
     "d16x8-lr3e-4-tau0.01": [*D16, "--solved-learning-rate", "3e-4", "--solved-target-tau", "0.01"],
     "d16x8-lr5e-4-tau0.01": [*D16, "--solved-learning-rate", "5e-4", "--solved-target-tau", "0.01"],
-}
-# Issue 37's candidates: new ingredients on top of the defaults of 8869e84 (d16x8-mid), not of BEFORE. NOSLOW: no
-# post-check switch (the solved_* rates equal the rates before the check).
-NOSLOW = ["--solved-learning-rate", "1e-3", "--solved-target-tau", "0.02"]
-SLOWER = ["--solved-learning-rate", "1e-4", "--solved-target-tau", "0.002"]
-ON_DEFAULTS = {
-    "n3": ["--n-step", "3"],
-    "n3-ln": ["--n-step", "3", "--layer-norm"],
-    "n3-ln-slower": ["--n-step", "3", "--layer-norm", "--solved-learning-rate", "1e-4", "--solved-target-tau", "0.002"],
-    "ln": ["--layer-norm"],
-    "n3-ln-noslow": ["--n-step", "3", "--layer-norm", *NOSLOW],
-    "n3-ln-mem50k": ["--n-step", "3", "--layer-norm", "--memory-size", "50000"],
-    "n3-ln-dueling": ["--n-step", "3", "--layer-norm", "--dueling"],
-    "falls": ["--keep-falls", "1000"],
-    "n3-ln-falls": ["--n-step", "3", "--layer-norm", "--keep-falls", "1000"],
-    "n3-ln-dueling-slower": ["--n-step", "3", "--layer-norm", "--dueling", *SLOWER],
-    "n3-ln-falls-slower": ["--n-step", "3", "--layer-norm", "--keep-falls", "1000", *SLOWER],
-    "n3-ln-mem50k-slower": ["--n-step", "3", "--layer-norm", "--memory-size", "50000", *SLOWER],
 }
 
 
@@ -138,7 +124,7 @@ def summary(results: list[dict]) -> dict:
 
 
 def shown(name: str, flags: list[str]) -> str:
-    """A setting's flags as the tables show them: its own, on top of BEFORE unless it is today's defaults."""
+    """A setting's flags as the tables show them: its own, on top of BEFORE (SETTINGS) or of today's DEFAULTS."""
     if name == "defaults":
         return "(today's defaults)"
     return " ".join(["BEFORE" if name in SETTINGS else "DEFAULTS", *flags])
@@ -169,14 +155,12 @@ def frontier_table(all_results: dict[str, tuple[list[str], list[dict]]]) -> str:
 
 
 def parse_setting(text: str) -> tuple[str, list[str]]:
-    """NAME from SETTINGS, or NAME=FLAGS for one not there, e.g. 'lr2e-3=--learning-rate 2e-3'."""
+    """NAME from SETTINGS (on BEFORE), or NAME=FLAGS on today's defaults, e.g. 'lr2e-3=--learning-rate 2e-3'."""
     name, _, flags = text.partition("=")
     if flags:
         return name, flags.split()
     if name == "defaults":
         return name, []
-    if name in ON_DEFAULTS:
-        return name, ON_DEFAULTS[name]
     if name not in SETTINGS:
         raise SystemExit(f"unknown setting {name!r}: defaults, one of {', '.join(SETTINGS)}, or NAME=FLAGS")
     return name, SETTINGS[name]
@@ -204,7 +188,7 @@ def main() -> None:
     for name, flags in map(parse_setting, args.settings):
         results = []
         for seed in args.seeds:
-            base = BEFORE if name in SETTINGS else []  # NAME=FLAGS and ON_DEFAULTS: on today's defaults
+            base = BEFORE if name in SETTINGS else []  # NAME=FLAGS: on today's defaults
             results.append(run_seed([*base, *flags], seed, args.stay, args.give_up))
             say(f"- {name}: {describe(results[-1])}")
         all_results[name] = (flags, results)

@@ -236,7 +236,7 @@ signal.signal(signal.SIGTERM, lambda signum, frame: done.append(signum))
 agent, rng = dqn.DQN(4, 2, dqn.Config()), np.random.default_rng(0)
 states = rng.normal(size=(8, 128, 4)).astype(np.float32)
 batch = dqn.Batch(states, rng.integers(2, size=(8, 128)).astype(np.int32), states, np.ones((8, 128), np.float32),
-                  np.zeros((8, 128), np.float32), np.ones((8, 128), np.float32))
+                  np.zeros((8, 128), np.float32))
 agent.learn(batch)  # compiled before the signals start
 print("ready", flush=True)
 deadline = time.time() + 60

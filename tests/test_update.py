@@ -55,7 +55,6 @@ def fixed_batch(size: int = 32) -> Batch:
         next_states=rng.normal(size=(size, 4)).astype(np.float32),
         rewards=np.ones(size, np.float32),
         terminated=(rng.random(size) < 0.2).astype(np.float32),
-        steps=np.ones(size, np.float32),
     )
 
 
@@ -152,11 +151,3 @@ def test_compiled_code_is_kept_on_disk_and_a_run_from_it_learns_the_same_weights
     assert again == first and [path.stat().st_mtime_ns for path in sorted(cache.glob("*.pb"))] == stamps  # read
     off = probe("off")
     assert off == ["None", first[1]] and not (home / ".cache" / "dqn_cartpole").exists()  # none kept, same weights
-
-
-def test_an_n_step_target_discounts_the_bootstrap_by_gamma_to_the_n():
-    # Worked by hand: three rewards of 1 already summed (1 + 0.9 + 0.81 = 2.71), then 0.9^3 * max Q(s_3) = 0.729 * 10.
-    rewards, terminated = np.float32([2.71, 2.71, 1.9]), np.float32([0, 1, 0])
-    next_q, steps = np.float32([[10, 4], [10, 4], [10, 4]]), np.float32([3, 3, 2])
-    targets = td_targets(rewards, terminated, next_q, gamma=0.9, steps=steps).numpy()
-    np.testing.assert_allclose(targets, [2.71 + 7.29, 2.71, 1.9 + 0.81 * 10], rtol=1e-6)
