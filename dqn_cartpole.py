@@ -45,8 +45,10 @@ tf = keras = layers = None  # on import, or by the command line once its flags a
 
 
 # A signal that lands while oneDNN's JIT matrix kernels run can corrupt the heap (uxlfoundation/oneDNN#4845; glibc
-# then aborts): a compiled call holds Ctrl-C and SIGTERM until it returns. Windows has no signal masks, and no need.
-HOLD, STOP_SIGNALS = getattr(signal, "pthread_sigmask", None), (signal.SIGINT, signal.SIGTERM)
+# then aborts): a compiled call holds Ctrl-C, SIGTERM and SIGHUP (a closed terminal) until it returns. Windows has
+# no signal masks, and no need, and no SIGHUP.
+HOLD = getattr(signal, "pthread_sigmask", None)
+STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
 
 
 def compiled(function):
@@ -554,7 +556,8 @@ class RunPaths:
 def read_run_file(folder: Path) -> dict:
     """A run folder's run.json, or {} where there is none (or none readable)."""
     with contextlib.suppress(OSError, ValueError):
-        return dict(json.loads((folder / "run.json").read_text()))
+        info = json.loads((folder / "run.json").read_text())
+        return info if isinstance(info, dict) else {}
     return {}
 
 
@@ -587,6 +590,10 @@ def new_run_paths(models_root, plots_root, prefix: str, settings: Settings, resu
     """Claim the next free PREFIX_N in both roots, a run of its own whatever else is there: its paths and its lock."""
     roots, pattern = [Path(models_root), Path(plots_root)], re.compile(re.escape(prefix) + r"_(\d+)")
     for root in roots:  # a root that is a file, or lies inside one, is refused before any folder is made
+        broken = next((p for p in (root.absolute(), *root.absolute().parents) if p.is_symlink() and not p.exists()), 0)
+        if broken:
+            raise ValueError(f"cannot make the run's folders in {root}: {broken} is a link to {os.readlink(broken)}, "
+                             "which is not there (a disk not mounted?).")  # fmt: skip
         found = next(folder for folder in (root.absolute(), *root.absolute().parents) if folder.exists())
         if not found.is_dir():
             raise ValueError(f"cannot make the run's folders in {root}: {found} is a file, not a folder.")
@@ -595,13 +602,16 @@ def new_run_paths(models_root, plots_root, prefix: str, settings: Settings, resu
     try:
         for number in itertools.count(max(taken, default=0) + 1):  # a run started beside this one took N: N + 1
             paths = RunPaths(roots[0] / f"{prefix}_{number}", roots[1] / f"{prefix}_{number}")
-            with contextlib.suppress(FileExistsError):
+            try:
                 paths.models_dir.mkdir(parents=True)
                 made = [paths.models_dir]
-                if paths.plots_dir.resolve() != paths.models_dir.resolve():  # unless both roots are one folder
+                if not (paths.plots_dir.is_dir() and paths.plots_dir.samefile(paths.models_dir)):  # two roots, one
                     paths.plots_dir.mkdir(parents=True)  # fails if it exists: no other run's files are written over
                     made.append(paths.plots_dir)
                 break
+            except FileExistsError as error:  # N is taken, unless what is in the way is no folder (a broken link)
+                if not Path(error.filename).is_dir():
+                    raise ValueError(f"{error.filename} is in the way and is not a folder") from None
             for folder in made:  # N's plots folder is another run's: the models folder made for it goes
                 folder.rmdir()
             made = []
@@ -698,8 +708,7 @@ class RunLog(Bookkeeping):
                 "wall_seconds": self.seconds, "env_steps": run.env_steps}  # fmt: skip
 
     def say(self, line: str) -> None:
-        self.bar.write(line)
-        sys.stdout.flush()
+        echo(line, self.bar.write)
 
     def episodes_finished(self, run: Run, returns: np.ndarray, lengths: np.ndarray, epsilon: float) -> None:
         first, seconds = run.episodes - len(returns) + 1, self.seconds
@@ -824,7 +833,7 @@ def train_and_save(config: Settings, models_dir=None, plots_dir=None, resume=Non
     goes on in its own run's folders from that run's latest checkpoint; from any other, it is a new run. All is
     checked before any folder is made. A save that fails (a full disk) stops training: see log.save_error."""
     check_settings(config)
-    if name is not None and not re.fullmatch(r"[A-Za-z0-9][\w.-]{0,79}", name):
+    if name is not None and not re.fullmatch(r"[^\W_][\w.-]{0,79}", name):  # letters and digits of any script
         raise ValueError(f"--name {name!r} must be 1-80 letters, digits, '.', '_' or '-', the first a letter or digit.")
     arrays, record = read_state(Path(resume)) if resume else ({}, None)
     if record is not None:
@@ -998,6 +1007,8 @@ def find_checkpoint(path: str | os.PathLike, to_resume: bool) -> Path:
     path = Path(path)
     if path.name.endswith(".state.npz"):  # the state of NAME.keras: that checkpoint
         return path.with_name(path.name.removesuffix(".state.npz") + ".keras")
+    if path.is_file() and path.suffix != ".keras":
+        raise ValueError(f"{path} is not a checkpoint: give a .keras file, or a run's folder.")
     if path.is_dir() and not to_resume:
         if not (path / "best.keras").is_file():
             raise ValueError(f"{path} is a folder with no best.keras in it: give a .keras file to play.")
@@ -1083,8 +1094,12 @@ def check_play(episodes: int, seed: int, max_steps: int | None, gif: str | None,
         (episodes <= 0, f"--episodes must be a positive whole number, got {episodes}."),
         (max_steps is not None and max_steps <= 0, f"--max-steps must be a positive whole number, got {max_steps}."),
         (seed < 0, f"--seed must be a whole number of at least 0, got {seed}."),
-        (gif and (Path(gif).is_dir() or not Path(gif).resolve().parent.is_dir()),
-         f"--gif {gif} must name a file in a folder that exists, such as plots/agent.gif."),
+        (gif is not None and (not gif or Path(gif).is_dir() or not Path(gif).resolve().parent.is_dir()),
+         f"--gif {gif or repr(gif)} must name a file in a folder that exists, such as plots/agent.gif."),
+        (gif and Path(gif).is_file() and Path(gif).read_bytes()[:3] != b"GIF",
+         f"--gif {gif} is a file that is not a GIF: name a new file, or a GIF to replace."),
+        (gif and any((Path(gif).resolve().parent / mark).exists() for mark in ("run.json", OWNER)),
+         f"--gif {gif} lies in a run's folder, which holds only what its run writes: name a file elsewhere."),
     ]:  # fmt: skip
         if wrong:
             raise ValueError(why)
@@ -1206,6 +1221,15 @@ def config_from_args(args) -> Settings:
     return dataclasses.replace(base, **given)
 
 
+def echo(line: str, write=print) -> None:
+    """Print a line; once stdout is closed (`| head`, a closed terminal), print nothing more and go on."""
+    try:
+        write(line)
+        sys.stdout.flush()
+    except OSError:  # BrokenPipeError, or EIO from a terminal that is gone: its lines go nowhere from now on
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
 def shorter(path) -> str:
     """`path` relative to this folder where that is shorter (and still names a folder), else as it is."""
     with contextlib.suppress(ValueError):  # on Windows, a path on another drive has no relative form
@@ -1258,9 +1282,15 @@ def main(argv: list[str] | None = None) -> int:
             check_play(args.episodes, args.seed, args.max_steps, args.gif, args.human)
             checkpoint = args.checkpoint and find_checkpoint(args.checkpoint, to_resume=False)
             load_tensorflow()
-            play(checkpoint, args.env, args.episodes, args.seed, args.max_steps, args.gif, human=args.human)
+            try:
+                play(checkpoint, args.env, args.episodes, args.seed, args.max_steps, args.gif, args.human, echo)
+            except OSError as error:  # the GIF: a full disk, a folder that cannot be written
+                print(f"error: could not write {error.filename} ({error.strerror}).", file=sys.stderr)
+                return 1
             return 0
         args.resume = args.resume and find_checkpoint(args.resume, to_resume=True)
+        if args.resume == "":
+            raise ValueError("--resume needs a checkpoint (a .keras file) or a run's folder, got ''.")
         config = config_from_args(args)
         check_settings(config)
         load_tensorflow()
@@ -1278,16 +1308,16 @@ def main(argv: list[str] | None = None) -> int:
     if log.save_error is not None:
         kept = f"the run's last good checkpoint is {log.last_checkpoint}" if log.last_checkpoint else "no checkpoint"
         print(f"error: could not write {log.save_error.filename} ({log.save_error.strerror}); {kept}", file=sys.stderr)
-        print(again if log.last_checkpoint else "train again once the disk has room")
+        echo(again if log.last_checkpoint else "train again once the disk has room")
         return 1
     if log.signal is not None:
-        print(f"stopped by {signal.Signals(log.signal).name}: saved {log.last_checkpoint}, {log.paths.log} "
-              f"and {log.paths.plot}")  # fmt: skip
-        print(again)
+        echo(f"stopped by {signal.Signals(log.signal).name}: saved {log.last_checkpoint}, {log.paths.log} "
+             f"and {log.paths.plot}")  # fmt: skip
+        echo(again)
         return 128 + log.signal
     best = f"best greedy evaluation {log.standing.best_screen:.1f} at episode {log.best_episode}"
-    print(f"done: {log.paths.name}, {len(log.returns)} episodes; {best} -> {log.paths.best}")
-    print(f"log: {log.paths.log}  plot: {log.paths.plot}")
+    echo(f"done: {log.paths.name}, {len(log.returns)} episodes; {best} -> {log.paths.best}")
+    echo(f"log: {log.paths.log}  plot: {log.paths.plot}")
     return 0
 
 

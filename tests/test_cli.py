@@ -225,6 +225,35 @@ def test_a_signal_saves_everything_and_the_printed_line_resumes_the_run(tmp_path
     assert sorted(p.name for p in models.parent.iterdir()) == ["CartPole-v1_1"]  # the same run went on
 
 
+def test_a_run_name_may_be_written_in_any_script(tmp_path):
+    result = run_cli("train", *TINY, "--name", "名前", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "models" / "名前_1" / "best.keras").is_file() and (tmp_path / "plots" / "名前_1").is_dir()
+
+
+def test_closing_the_terminal_saves_as_sigterm_does(tmp_path):
+    """SIGHUP (a closed terminal, a dropped ssh session): every file whole and the continue line, exit 128 + 1."""
+    process, models, plots = start_training([sys.executable, str(SCRIPT)], tmp_path, tmp_path)
+    process.send_signal(signal.SIGHUP)
+    check_stopped(process, signal.SIGHUP, 129, models, plots)
+
+
+def test_a_reader_that_stops_reading_never_stops_training(tmp_path):
+    """`train ... | head -1`: the lines after the first go nowhere; training, best.keras and the log all finish."""
+    first = subprocess.run([sys.executable, str(SCRIPT), "train", *TINY], cwd=tmp_path, capture_output=True,
+                           env=headless_env())  # fmt: skip
+    assert first.returncode == 0, first.stderr
+    source = sorted((tmp_path / "models" / "CartPole-v1_1").glob("episode_*.keras"))[0]  # not the latest: a fork
+    command = f"{shlex.quote(sys.executable)} {shlex.quote(str(SCRIPT))} train {' '.join(TINY)} --total-steps 3200 "
+    result = subprocess.run(["bash", "-c", f"set -o pipefail; {command} --resume {source} | head -1"], cwd=tmp_path,
+                            capture_output=True, text=True, timeout=300, env=headless_env())  # fmt: skip
+    assert result.returncode == 0 and "Traceback" not in result.stderr, result.stderr
+    assert result.stdout.startswith("note: ") and len(result.stdout.splitlines()) == 1
+    fork, plots = tmp_path / "models" / "CartPole-v1_2", tmp_path / "plots" / "CartPole-v1_2"
+    assert dqn.read_state(fork / dqn.read_run_file(fork)["latest"])[1]["env_steps"] == 3200
+    assert (fork / "best.keras").is_file() and (plots / "rewards.png").is_file()
+
+
 UPDATES_UNDER_SIGNALS = """
 import signal, time
 import numpy as np

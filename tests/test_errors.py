@@ -25,6 +25,9 @@ def bad_files(tmp_path_factory):
     keras.Model(inputs, layers.Dense(2)(layers.Lambda(lambda x: x * 2)(inputs))).save(folder / "lambda.keras")
     wide = keras.Input((6,))  # an Acrobot-shaped network: 6 inputs, 3 actions
     keras.Model(wide, layers.Dense(3)(wide)).save(folder / "acrobot.keras")
+    (folder / "README.md").write_text("# notes\n")
+    (folder / "listed").mkdir()  # a run.json that is JSON, but not an object
+    (folder / "listed" / "run.json").write_text("[1, 2]\n")
     (folder / "checkpoints").mkdir()  # a folder of checkpoints with no run.json
     shutil.copyfile(SHIPPED, folder / "checkpoints" / "episode_0010.keras")
     return folder
@@ -88,11 +91,22 @@ def refused(argv, cwd, stdout=()) -> str:
         (["train", "--name", ".."], "--name '..' must be"),
         (["train", "--models-dir", "a_file/models"], "a_file/models"),
         (["train", "--plots-dir", "a_file/plots"], "a_file/plots"),
+        (["train", "--models-dir", "unplugged"], "unplugged is a link to "),  # a disk not mounted
+        (["train", "--plots-dir", "unplugged/plots"], "which is not there (a disk not mounted?)"),
+        (["train", "--resume", ""], "--resume needs a checkpoint (a .keras file) or a run's folder, got ''"),
+        (["train", "--resume", "{d}/README.md"], "{d}/README.md is not a checkpoint: give a .keras file"),
+        (["train", "--resume", "{d}/listed"], "{d}/listed is not a run's folder with a checkpoint"),
+        (["play", str(SHIPPED), "--gif", ""], "--gif '' must name a file"),
+        (["play", str(SHIPPED), "--gif", "{d}/README.md"], "--gif {d}/README.md is a file that is not a GIF"),
+        (["play", str(SHIPPED), "--gif", "a_run/agent.gif"], "--gif a_run/agent.gif lies in a run's folder"),
     ],
 )
 def test_bad_input_gets_one_clear_line_and_nothing_is_written(bad_files, tmp_path, monkeypatch, argv, expected):
     monkeypatch.chdir(tmp_path)  # where train would make models/ and plots/
     (tmp_path / "a_file").write_text("")
+    (tmp_path / "unplugged").symlink_to(tmp_path / "usb" / "models")  # a link to a folder that is not there
+    (tmp_path / "a_run").mkdir()
+    (tmp_path / "a_run" / "run.json").write_text("{}")
     argv = [a.format(d=bad_files) for a in argv]
     argv = [argv[0], *TINY, *argv[1:]] if argv[0] == "train" else argv  # the flags tested come last and win
     assert expected.format(d=bad_files) in refused(argv, tmp_path)
