@@ -842,7 +842,7 @@ def train_and_save(config: Settings, models_dir=None, plots_dir=None, resume=Non
         tensorboard = record["tensorboard"] if tensorboard is None else tensorboard
     if tensorboard and importlib.util.find_spec("tensorboard") is None:
         raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard.")
-    caught, log, handle = [], None, None  # from here on, Ctrl-C or SIGTERM ends training after its step
+    caught, log, handle = [], None, None  # from here on, Ctrl-C, SIGTERM or SIGHUP ends training after its step
 
     def stop_after_this_step(signum, frame):  # and the saves complete, even where it came while folders were made
         caught.append(signum)
