@@ -13,31 +13,36 @@ resume, the log and plot, play and the command line. The plumbing block below th
 
 from __future__ import annotations
 
-import argparse
-import ast
-import contextlib
-import csv
-import dataclasses
-import importlib.metadata
-import importlib.util
-import inspect
-import itertools
-import json
-import math
-import os
-import re
-import shlex
-import signal
-import subprocess
 import sys
-import time
-from collections import deque
-from pathlib import Path
-from typing import NamedTuple
 
-import gymnasium as gym
-import numpy as np
-from tqdm.auto import tqdm  # the notebook widget in Jupyter, a text bar in a shell
+try:  # Ctrl-C while these load (about a second): nothing is written yet, so end quietly, exit 130
+    import argparse
+    import ast
+    import contextlib
+    import csv
+    import dataclasses
+    import hashlib
+    import importlib.metadata
+    import importlib.util
+    import inspect
+    import itertools
+    import json
+    import math
+    import os
+    import re
+    import shlex
+    import signal
+    import subprocess
+    import time
+    from collections import deque
+    from pathlib import Path
+    from typing import NamedTuple
+
+    import gymnasium as gym
+    import numpy as np
+    from tqdm.auto import tqdm  # the notebook widget in Jupyter, a text bar in a shell
+except KeyboardInterrupt:
+    sys.exit(130)
 
 # ======================================================================================
 # Plumbing, not the algorithm: `compiled`, which Part 1 uses. TensorFlow is loaded by load_tensorflow (Part 2's end):
@@ -151,8 +156,13 @@ def make_envs(env_id: str, num_envs: int, max_steps: int | None = None) -> gym.v
     """Vectorised envs with same-step autoreset, recording each episode's return and length; max_steps: a time limit."""
     # Same-step autoreset: the step that ends an episode returns the next one's first observation and puts the
     # last in info["final_obs"]. (The default, next-step autoreset, would join two episodes in one transition.)
-    envs = gym.make_vec(env_id, num_envs, vectorization_mode="sync", max_episode_steps=max_steps,
-                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})  # fmt: skip
+    envs = gym.make_vec(
+        env_id,
+        num_envs,
+        vectorization_mode="sync",
+        max_episode_steps=max_steps,
+        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP},
+    )
     return gym.wrappers.vector.RecordEpisodeStatistics(envs)
 
 
@@ -394,16 +404,37 @@ class Settings(Config):
 # network (a hard copy after every step is the same as regressing on the network itself). Ours stop
 # at the first passed check; `--preset article --no-early-stop` runs all 1000 episodes as it did.
 ARTICLE = Settings(
-    episodes=1000, total_steps=1_000_000, num_envs=1, hidden_units=(16, 16, 16, 16), learning_rate=0.01,
-    gamma=0.95, double_dqn=False, memory_size=10_000, batch_size=16, learning_starts=160, train_every=1,
-    steps_per_execution=1, target_tau=1.0, loss="mse", max_grad_norm=math.inf,
-    epsilon_schedule="episode", epsilon_start=0.4, epsilon_decay=0.95, epsilon_end=0.1, solved_learning_rate=0.01,
-    solved_target_tau=1.0, checkpoint_every=10,
-)  # fmt: skip
+    episodes=1000,
+    total_steps=1_000_000,
+    num_envs=1,
+    hidden_units=(16, 16, 16, 16),
+    learning_rate=0.01,
+    gamma=0.95,
+    double_dqn=False,
+    memory_size=10_000,
+    batch_size=16,
+    learning_starts=160,
+    train_every=1,
+    steps_per_execution=1,
+    target_tau=1.0,
+    loss="mse",
+    max_grad_norm=math.inf,
+    epsilon_schedule="episode",
+    epsilon_start=0.4,
+    epsilon_decay=0.95,
+    epsilon_end=0.1,
+    solved_learning_rate=0.01,
+    solved_target_tau=1.0,
+    checkpoint_every=10,
+)
 PRESETS = {"default": Settings(), "article": ARTICLE}
 RULES = [  # (fields, the test each must pass, what the test asks)
-    ("episodes total_steps num_envs memory_size batch_size train_every steps_per_execution epsilon_decay_steps "
-     "eval_every eval_episodes confirm_episodes checkpoint_every", lambda v: v > 0, "a positive whole number"),
+    (
+        "episodes total_steps num_envs memory_size batch_size train_every steps_per_execution epsilon_decay_steps "
+        "eval_every eval_episodes confirm_episodes checkpoint_every",
+        lambda v: v > 0,
+        "a positive whole number",
+    ),
     ("seed", lambda v: v >= 0, "a whole number of at least 0"),
     ("epsilon_start epsilon_end epsilon_decay", lambda v: 0 <= v <= 1, "in [0, 1]"),
     ("gamma", lambda v: 0 <= v < 1, "in [0, 1)"),
@@ -413,7 +444,7 @@ RULES = [  # (fields, the test each must pass, what the test asks)
     ("hidden_units", lambda v: all(units > 0 for units in v), "positive widths (none at all: a linear Q)"),
     ("loss", lambda v: v in ("huber", "mse"), "'huber' or 'mse'"),
     ("epsilon_schedule", lambda v: v in ("linear", "episode"), "'linear' or 'episode'"),
-]  # fmt: skip
+]
 
 
 def check_settings(config: Settings) -> None:
@@ -443,8 +474,10 @@ def make_single_env(env_id: str, render_mode: str | None = None, max_steps: int 
         raise ValueError(f"unknown environment id {env_id!r} ({error}).") from None
     if len(env.observation_space.shape or ()) != 1 or not isinstance(env.action_space, gym.spaces.Discrete):
         env.close()
-        raise ValueError(f"{env_id} has observations {env.observation_space} and actions {env.action_space}; this "
-                         "DQN needs a 1-D Box and Discrete actions.")  # fmt: skip
+        raise ValueError(
+            f"{env_id} has observations {env.observation_space} and actions {env.action_space}; this "
+            "DQN needs a 1-D Box and Discrete actions."
+        )
     return env
 
 
@@ -507,8 +540,15 @@ class Verdict(NamedTuple):
     stop: bool = False  # end training
 
 
-def judge(was: Standing, screen: float, check: float | None, threshold: float | None, step: int, episode: int,
-          early_stop: bool) -> Verdict:  # fmt: skip
+def judge(
+    was: Standing,
+    screen: float,
+    check: float | None,
+    threshold: float | None,
+    step: int,
+    episode: int,
+    early_stop: bool,
+) -> Verdict:
     """The decision after a screen (and, when one is due, its check), as a pure function of what it is given.
 
     At the threshold a screen asks for the check, over other seeds; a passed check is "solved". Before that, a
@@ -561,11 +601,14 @@ def read_run_file(folder: Path) -> dict:
     return {}
 
 
-def lock(folder: Path):
-    """Claim a run's folder for this command, or refuse while another holds it. Returns the open lock file."""
+def lock(folder: Path, must: bool = True):
+    """Claim a run's folder for this command, or refuse while another holds it. Returns the open lock file, or
+    None where the folder cannot be written and `must` is False (read-only media: nothing can change it)."""
     try:
-        handle = open(folder / ".lock", "a")  # noqa: SIM115 - held open by the run; closed by train_and_save
+        handle = open(folder / ".lock", "a")  # held open by the run; closed by train_and_save
     except OSError as error:
+        if not must:
+            return None
         raise ValueError(f"cannot write to {folder} ({error.strerror}).") from None
     try:
         if os.name == "nt":
@@ -579,46 +622,67 @@ def lock(folder: Path):
         return handle
     except OSError:
         handle.close()
-        raise ValueError(f"{folder} is in use by another command that trains it now: wait for it to end, or resume "
-                         "into a new run with --name NAME.") from None  # fmt: skip
+        raise ValueError(
+            f"{folder} is in use by another command that trains it now: wait for it to end, or resume "
+            "into a new run with --name NAME."
+        ) from None
 
 
 OWNER = ".owner"  # in a run's plots folder: the models folder of the run it belongs to
 
 
+def check_root(root: Path) -> None:
+    """Refuse, before any folder is made, a root that is a broken link, a file, or lies inside one."""
+    above = (root.absolute(), *root.absolute().parents)
+    broken = next((p for p in above if p.is_symlink() and not p.exists()), None)
+    if broken:
+        raise ValueError(
+            f"cannot make the run's folders in {root}: {broken} is a link to {os.readlink(broken)}, "
+            "which is not there (a disk not mounted?)."
+        )
+    found = next(folder for folder in above if folder.exists())
+    if not found.is_dir():
+        raise ValueError(f"cannot make the run's folders in {root}: {found} is a file, not a folder.")
+
+
+def make_run_folders(roots: list[Path], prefix: str, made: list[Path]) -> RunPaths:
+    """Make PREFIX_N in both roots for the first N above those taken that no run has: one mkdir each, which fails
+    where the folder exists, so that no other run's files are ever written over. `made` lists what it made."""
+    pattern = re.compile(re.escape(prefix) + r"_(\d+)")
+    taken = [int(m[1]) for root in roots if root.is_dir() for p in root.iterdir() if (m := pattern.fullmatch(p.name))]
+    for number in itertools.count(max(taken, default=0) + 1):  # a run started beside this one took N: N + 1
+        paths = RunPaths(roots[0] / f"{prefix}_{number}", roots[1] / f"{prefix}_{number}")
+        try:
+            paths.models_dir.mkdir(parents=True)
+            made.append(paths.models_dir)
+            if not (paths.plots_dir.is_dir() and paths.plots_dir.samefile(paths.models_dir)):  # two roots, one
+                paths.plots_dir.mkdir(parents=True)
+                made.append(paths.plots_dir)
+            return paths
+        except FileExistsError as error:  # N is taken, unless what is in the way is no folder (a broken link)
+            if not Path(error.filename).is_dir():
+                raise ValueError(f"{error.filename} is in the way and is not a folder") from None
+        while made:  # N's plots folder is another run's: the models folder made for it goes
+            made.pop().rmdir()
+
+
 def new_run_paths(models_root, plots_root, prefix: str, settings: Settings, resumed_from=None):
     """Claim the next free PREFIX_N in both roots, a run of its own whatever else is there: its paths and its lock."""
-    roots, pattern = [Path(models_root), Path(plots_root)], re.compile(re.escape(prefix) + r"_(\d+)")
-    for root in roots:  # a root that is a file, or lies inside one, is refused before any folder is made
-        broken = next((p for p in (root.absolute(), *root.absolute().parents) if p.is_symlink() and not p.exists()), 0)
-        if broken:
-            raise ValueError(f"cannot make the run's folders in {root}: {broken} is a link to {os.readlink(broken)}, "
-                             "which is not there (a disk not mounted?).")  # fmt: skip
-        found = next(folder for folder in (root.absolute(), *root.absolute().parents) if folder.exists())
-        if not found.is_dir():
-            raise ValueError(f"cannot make the run's folders in {root}: {found} is a file, not a folder.")
-    taken = [int(m[1]) for root in roots if root.is_dir() for p in root.iterdir() if (m := pattern.fullmatch(p.name))]
+    roots = [Path(models_root), Path(plots_root)]
+    for root in roots:
+        check_root(root)
     made, handle = [], None  # what this command made: removed again if it cannot finish
     try:
-        for number in itertools.count(max(taken, default=0) + 1):  # a run started beside this one took N: N + 1
-            paths = RunPaths(roots[0] / f"{prefix}_{number}", roots[1] / f"{prefix}_{number}")
-            try:
-                paths.models_dir.mkdir(parents=True)
-                made = [paths.models_dir]
-                if not (paths.plots_dir.is_dir() and paths.plots_dir.samefile(paths.models_dir)):  # two roots, one
-                    paths.plots_dir.mkdir(parents=True)  # fails if it exists: no other run's files are written over
-                    made.append(paths.plots_dir)
-                break
-            except FileExistsError as error:  # N is taken, unless what is in the way is no folder (a broken link)
-                if not Path(error.filename).is_dir():
-                    raise ValueError(f"{error.filename} is in the way and is not a folder") from None
-            for folder in made:  # N's plots folder is another run's: the models folder made for it goes
-                folder.rmdir()
-            made = []
+        paths = make_run_folders(roots, prefix, made)
         handle = lock(paths.models_dir)
-        paths.write_run_file(folder=str(paths.models_dir.resolve()), plots=str(paths.plots_dir.resolve()),
-                             prefix=prefix, latest=None, resumed_from=resumed_from and str(resumed_from),
-                             settings=dataclasses.asdict(settings))  # fmt: skip
+        paths.write_run_file(
+            folder=str(paths.models_dir.resolve()),
+            plots=str(paths.plots_dir.resolve()),
+            prefix=prefix,
+            latest=None,
+            resumed_from=resumed_from and str(resumed_from),
+            settings=dataclasses.asdict(settings),
+        )
         (paths.plots_dir / OWNER).write_text(str(paths.models_dir.resolve()))
         return paths, handle
     except (OSError, ValueError) as error:  # a root that cannot be written
@@ -633,44 +697,79 @@ def new_run_paths(models_root, plots_root, prefix: str, settings: Settings, resu
         raise ValueError(f"cannot make the run's folders in {models_root} and {plots_root} ({why}).") from None
 
 
-def resume_paths(checkpoint: Path, settings: Settings, models_root, plots_root, name: str | None):
-    """Where a resume writes, its lock, and the line that says which: the checkpoint's own run where it is the
-    latest checkpoint of a run at home (its run.json names this folder) and no other folder was asked; else a new
-    run, beside the source if that is at home."""
+def hold_run(path: Path, asked) -> object | None:
+    """The lock of the run a resume names, taken before its latest checkpoint is read (so that it is the latest),
+    where the resume would go on in place; None where it cannot (not at home, a new run asked, read-only)."""
+    folder = path if path.is_dir() else path.parent
+    home = read_run_file(folder).get("folder") == str(folder.resolve())
+    return lock(folder, must=False) if home and not asked else None
+
+
+def resume_paths(checkpoint: Path, settings: Settings, models_root, plots_root, name: str | None, handle=None):
+    """Where a resume writes, its lock, the line that says which, and whether it goes on in place: the checkpoint's
+    own run where it is the latest checkpoint of a run at home (its run.json names this folder) and no other folder
+    was asked; else a new run, beside the source if that is at home. `handle`: the run's lock, if already taken."""
     folder, info = checkpoint.parent, read_run_file(checkpoint.parent)
     home, asked = info.get("folder") == str(folder.resolve()), name or models_root or plots_root
-    handle = lock(folder) if home and not asked else None  # one command at a time: refused while another trains it
+    if handle is None and home and not asked:
+        handle = lock(folder, must=False)  # one command at a time: refused while another trains it
     info = read_run_file(folder) if handle else info  # as the last command on the run left it
     plots = Path(shorter(info["plots"])) if home else None
     owner = plots and (plots / OWNER).is_file() and (plots / OWNER).read_text()
+    restored = plots and plots.is_dir() and not (plots / OWNER).exists()  # copied back without its dotfiles
     reasons = [  # for a new run: the first that applies
         (not info, f"{folder} holds no run.json"),
         (not home, f"{folder} was copied or moved from {info.get('folder')}"),
         (checkpoint.name != info.get("latest"), f"{checkpoint.name} is not where {folder.name} left off"),
         (asked, "as asked (--name, --models-dir or --plots-dir)"),
+        (handle is None, f"{folder} cannot be written"),
+        (
+            restored,
+            f"{plots} has no {OWNER} file (to resume in place, write {folder.resolve()} into {plots}{os.sep}{OWNER})",
+        ),
         (plots and plots.is_dir() and owner != str(folder.resolve()), f"{plots} holds another run's files"),
     ]
     why = next((why for applies, why in reasons if applies), None)
     if why is None:
-        try:
-            plots.mkdir(parents=True, exist_ok=True)  # made again where it was deleted
-            (plots / OWNER).write_text(str(folder.resolve()))
-        except OSError as error:
-            handle.close()
-            raise ValueError(f"cannot make the run's plots folder {plots} ({error.strerror}).") from None
-        return RunPaths(folder, plots), handle, f"resuming {folder.name} at {checkpoint.name}"
+        note = f"resuming {folder.name} at {checkpoint.name}"
+        return RunPaths(folder, reclaim_plots(plots, folder, handle)), handle, note, True
     if handle is not None:
         handle.close()
     models_root = models_root or (folder.parent if home else "models")
     plots_root = plots_root or (plots.parent if home else "plots")
-    prefix = name or info.get("prefix") or settings.env_id
-    paths, handle = new_run_paths(models_root, plots_root, prefix, settings, checkpoint)
-    return paths, handle, f"note: {why}, so this resume is a new run, {paths.models_dir} ({folder} stays as it is)"
+    paths, handle = new_run_paths(
+        models_root, plots_root, name or info.get("prefix") or settings.env_id, settings, checkpoint
+    )
+    note = f"note: {why}, so this resume is a new run, {paths.models_dir} ({folder} stays as it is)"
+    return paths, handle, note, False
+
+
+def reclaim_plots(plots: Path, folder: Path, handle) -> Path:
+    """A run's plots folder as the resume in place needs it: there, its own, and rid of a killed save's leftovers."""
+    try:
+        plots.mkdir(parents=True, exist_ok=True)  # made again where it was deleted
+        (plots / OWNER).write_text(str(folder.resolve()))
+        for stale in [*folder.glob(".*.tmp.*"), *plots.glob(".*.tmp.*")]:  # of a command killed mid-save
+            stale.unlink()
+        return plots
+    except OSError as error:
+        handle.close()
+        raise ValueError(f"cannot make the run's plots folder {plots} ({error.strerror}).") from None
 
 
 # ---- The bookkeeping: CSV rows, evaluations, best.keras and checkpoints, progress bar, TensorBoard, Ctrl-C ----
-LOG_FIELDS = ["episode", "env_steps", "return", "length", "epsilon", "loss", "mean_q", "eval_return",
-              "check_return", "wall_seconds"]  # fmt: skip
+LOG_FIELDS = [
+    "episode",
+    "env_steps",
+    "return",
+    "length",
+    "epsilon",
+    "loss",
+    "mean_q",
+    "eval_return",
+    "check_return",
+    "wall_seconds",
+]
 
 
 class RunLog(Bookkeeping):
@@ -680,8 +779,15 @@ class RunLog(Bookkeeping):
         super().__init__()
         self.config, self.paths, self.tensorboard = config, paths, tensorboard
         self.threshold = gym.spec(config.env_id).reward_threshold  # 475 for CartPole-v1
-        saved = saved or {"rows": [], "checkpoints": [], "standing": {}, "next_eval": config.eval_every,
-                          "last_eval_step": None, "wall_seconds": 0.0, "env_steps": 0}  # fmt: skip
+        saved = saved or {
+            "rows": [],
+            "checkpoints": [],
+            "standing": {},
+            "next_eval": config.eval_every,
+            "last_eval_step": None,
+            "wall_seconds": 0.0,
+            "env_steps": 0,
+        }
         self.rows: list[dict] = saved["rows"]  # one per episode, and one per evaluation after the last episode
         self.returns = [row["return"] for row in self.rows if row["episode"] != ""]
         self.checkpoints: list[int] = saved["checkpoints"]  # the episodes with a checkpoint, for the plot
@@ -693,8 +799,9 @@ class RunLog(Bookkeeping):
         self.save_error: OSError | None = None  # a save that failed (a full disk): training stopped there
         self.last_checkpoint: Path | None = None
         self.envs = {}  # the screen's and the check's, made on first use
-        self.bar = tqdm(total=last_step(config), initial=saved["env_steps"], disable=not progress, unit="step",
-                        dynamic_ncols=True)  # fmt: skip
+        self.bar = tqdm(
+            total=last_step(config), initial=saved["env_steps"], disable=not progress, unit="step", dynamic_ncols=True
+        )
         self.writer = tf.summary.create_file_writer(str(paths.plots_dir)) if tensorboard else None
 
     best_episode = property(lambda self: self.standing.best_episode)
@@ -703,9 +810,15 @@ class RunLog(Bookkeeping):
 
     def state(self, run: Run) -> dict:
         """What resuming needs to carry the log on (JSON)."""
-        return {"rows": self.rows, "checkpoints": self.checkpoints, "standing": dataclasses.asdict(self.standing),
-                "next_eval": self.next_eval, "last_eval_step": self.last_eval_step,
-                "wall_seconds": self.seconds, "env_steps": run.env_steps}  # fmt: skip
+        return {
+            "rows": self.rows,
+            "checkpoints": self.checkpoints,
+            "standing": dataclasses.asdict(self.standing),
+            "next_eval": self.next_eval,
+            "last_eval_step": self.last_eval_step,
+            "wall_seconds": self.seconds,
+            "env_steps": run.env_steps,
+        }
 
     def say(self, line: str) -> None:
         echo(line, self.bar.write)
@@ -714,11 +827,26 @@ class RunLog(Bookkeeping):
         first, seconds = run.episodes - len(returns) + 1, self.seconds
         super().episodes_finished(run, returns, lengths, epsilon)  # the returns, as Part 1 keeps them
         for episode, episode_return, length in zip(range(first, run.episodes + 1), returns, lengths):
-            self.rows.append(self.row(run, episode=episode, **{"return": float(episode_return)}, length=int(length),
-                                      epsilon=round(epsilon, 4)))  # fmt: skip
-            self.scalars(run.env_steps, {"charts/episodic_return": episode_return, "charts/episodic_length": length,
-                                         "charts/epsilon": epsilon, "charts/SPS": run.env_steps / seconds,
-                                         "losses/td_loss": run.loss, "losses/mean_max_q": run.mean_q})  # fmt: skip
+            self.rows.append(
+                self.row(
+                    run,
+                    episode=episode,
+                    **{"return": float(episode_return)},
+                    length=int(length),
+                    epsilon=round(epsilon, 4),
+                )
+            )
+            self.scalars(
+                run.env_steps,
+                {
+                    "charts/episodic_return": episode_return,
+                    "charts/episodic_length": length,
+                    "charts/epsilon": epsilon,
+                    "charts/SPS": run.env_steps / seconds,
+                    "losses/td_loss": run.loss,
+                    "losses/mean_max_q": run.mean_q,
+                },
+            )
         self.bar.update(run.env_steps - self.bar.n)
         mean20 = f"{np.mean(self.returns[-20:]):.0f}"
         self.bar.set_postfix(episode=run.episodes, ret=f"{returns[-1]:.0f}", mean20=mean20, eps=f"{epsilon:.2f}")
@@ -735,8 +863,11 @@ class RunLog(Bookkeeping):
         """A CSV row at this env step; one holding only an evaluation leaves the episode's fields empty."""
         loss, mean_q = ("" if math.isnan(v) else round(v, 5) for v in (run.loss, run.mean_q))
         seconds = round(self.seconds, 3)
-        return {name: "" for name in LOG_FIELDS} | fields | {
-            "env_steps": run.env_steps, "loss": loss, "mean_q": mean_q, "wall_seconds": seconds}  # fmt: skip
+        return (
+            {name: "" for name in LOG_FIELDS}
+            | fields
+            | {"env_steps": run.env_steps, "loss": loss, "mean_q": mean_q, "wall_seconds": seconds}
+        )
 
     def greedy_mean(self, run: Run, use: str) -> float:
         """The mean return of the greedy policy over the screen's (or the check's) episodes."""
@@ -766,10 +897,16 @@ class RunLog(Bookkeeping):
         self.standing, self.best_due = verdict.standing, self.best_due or verdict.best
         self.stop = self.stop or verdict.stop
         if verdict.solved:
-            self.say(f"solved: check over {of}: mean return {check:.1f} >= {self.threshold:g} {where}, "
-                     f"{self.seconds:.1f} s of training")  # fmt: skip
-            self.say("stopping" if self.stop else f"training on with learning rate {config.solved_learning_rate:g}, "
-                     f"target tau {config.solved_target_tau:g}")  # fmt: skip
+            self.say(
+                f"solved: check over {of}: mean return {check:.1f} >= {self.threshold:g} {where}, "
+                f"{self.seconds:.1f} s of training"
+            )
+            self.say(
+                "stopping"
+                if self.stop
+                else f"training on with learning rate {config.solved_learning_rate:g}, "
+                f"target tau {config.solved_target_tau:g}"
+            )
             self.slow_down(run)
 
     def slow_down(self, run: Run) -> None:
@@ -825,23 +962,17 @@ def last_step(config: Settings) -> int:
     return -(-config.total_steps // config.num_envs) * config.num_envs
 
 
-def train_and_save(config: Settings, models_dir=None, plots_dir=None, resume=None, progress=True, tensorboard=None,
-                   name: str | None = None) -> RunLog:  # fmt: skip
-    """Train with Part 2's bookkeeping, into a run of its own: checkpoints, best.keras, the CSV log, the plot.
+def train_and_save(
+    config, models_dir=None, plots_dir=None, resume=None, progress=True, tensorboard=None, name=None, held=None
+) -> RunLog:
+    """Train with Part 2's bookkeeping (config: Settings), into a run of its own: checkpoints, best.keras, the CSV
+    log, the plot.
 
     A new run goes to MODELS_DIR/NAME_N and PLOTS_DIR/NAME_N (models, plots, the env id by default). A resume
     goes on in its own run's folders from that run's latest checkpoint; from any other, it is a new run. All is
-    checked before any folder is made. A save that fails (a full disk) stops training: see log.save_error."""
-    check_settings(config)
-    if name is not None and not re.fullmatch(r"[^\W_][\w.-]{0,79}", name):  # letters and digits of any script
-        raise ValueError(f"--name {name!r} must be 1-80 letters, digits, '.', '_' or '-', the first a letter or digit.")
-    arrays, record = read_state(Path(resume)) if resume else ({}, None)
-    if record is not None:
-        arrays["q_network"] = load_q_network(Path(resume)).get_weights()  # a damaged model is refused here, too
-        check_resume(config, record, Path(resume))
-        tensorboard = record["tensorboard"] if tensorboard is None else tensorboard
-    if tensorboard and importlib.util.find_spec("tensorboard") is None:
-        raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard.")
+    checked before any folder is made. A save that fails (a full disk) stops training: see log.save_error.
+    `resume`: a Checkpoint, or a path to read one from; `held`: its run's lock, where the caller took it."""
+    checkpoint, tensorboard = check_train(config, resume, name, tensorboard)
     caught, log, handle = [], None, None  # from here on, Ctrl-C, SIGTERM or SIGHUP ends training after its step
 
     def stop_after_this_step(signum, frame):  # and the saves complete, even where it came while folders were made
@@ -849,32 +980,15 @@ def train_and_save(config: Settings, models_dir=None, plots_dir=None, resume=Non
         if log is not None:
             log.stop = True
 
-    previous = {s: signal.signal(s, stop_after_this_step) for s in STOP_SIGNALS}
+    nohup = hasattr(signal, "SIGHUP") and signal.getsignal(signal.SIGHUP) == signal.SIG_IGN  # stays ignored, as asked
+    previous = {s: signal.signal(s, stop_after_this_step) for s in STOP_SIGNALS if not (nohup and s == signal.SIGHUP)}
     try:
-        if record is None:
-            paths, handle = new_run_paths(models_dir or "models", plots_dir or "plots", name or config.env_id, config)
-            note, saved = None, None
-        else:
-            paths, handle, note = resume_paths(Path(resume), config, models_dir, plots_dir, name)
-            saved, standing = record["log"], record["log"]["standing"]
-            if not note.startswith("resuming"):  # a new run: its best.keras and its checkpoints start afresh
-                fresh = Standing(screened_at=standing["screened_at"], solved_at=standing["solved_at"])
-                saved = saved | {"checkpoints": [], "standing": dataclasses.asdict(fresh)}
-        log = RunLog(config, paths, progress, bool(tensorboard), saved)
-        log.last_checkpoint, log.stop = resume and Path(resume), bool(caught)  # until it saves one of its own
+        paths, handle, note, saved = claim_run(config, checkpoint, models_dir, plots_dir, name, held)
+        log = RunLog(config, paths, progress, tensorboard, saved)
+        log.last_checkpoint, log.stop = checkpoint and checkpoint.path, bool(caught)  # until it saves its own
         if note:
             log.say(note)
-        run = new_run(config)
-        if record is not None:
-            resume_run(run, log, Path(resume), arrays, record)
-        train(run, log)
-        for s in STOP_SIGNALS:
-            signal.signal(s, signal.SIG_IGN)  # the saves that follow finish, whatever comes
-        ended = run.env_steps >= config.total_steps or run.episodes >= config.episodes
-        if caught and not (ended or config.early_stop and log.solved_step):  # one after the last step changes nothing
-            log.signal = caught[0]
-        log.finish(run)
-        run.envs.close()
+        run_to_its_end(config, checkpoint, log, caught)
     except OSError as error:  # a full disk, a folder made read-only or replaced by a file
         if log is None:
             raise
@@ -882,29 +996,81 @@ def train_and_save(config: Settings, models_dir=None, plots_dir=None, resume=Non
     finally:
         for s, old in previous.items():
             signal.signal(s, old)
-        if handle is not None:
-            handle.close()
+        for lock_file in (handle, held):  # held: closed here too where a new run took its place
+            if lock_file is not None:
+                lock_file.close()
         if log is not None:
             log.close()
     return log
 
 
-def check_resume(config: Settings, record: dict, checkpoint: Path) -> None:
+def check_train(config: Settings, resume, name: str | None, tensorboard) -> tuple[Checkpoint | None, bool]:
+    """Refuse, before any folder is made, what this run cannot do; the checkpoint it resumes, read once."""
+    check_settings(config)
+    if name is not None and not re.fullmatch(r"[^\W_][\w.-]{0,79}", name):  # letters and digits of any script
+        raise ValueError(f"--name {name!r} must be 1-80 letters, digits, '.', '_' or '-', the first a letter or digit.")
+    checkpoint = resume if isinstance(resume, Checkpoint) or resume is None else Checkpoint.read(resume)
+    if checkpoint is not None:
+        checkpoint.load_weights()  # a damaged model, or one from another moment than its state, is refused here
+        check_resume(config, checkpoint)
+        tensorboard = checkpoint.record["tensorboard"] if tensorboard is None else tensorboard
+    if tensorboard and importlib.util.find_spec("tensorboard") is None:
+        raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard.")
+    return checkpoint, bool(tensorboard)
+
+
+def claim_run(config: Settings, checkpoint: Checkpoint | None, models_dir, plots_dir, name, held):
+    """A run's folders and lock, the line that says where it goes, and the log state it carries on from."""
+    if checkpoint is None:
+        paths, handle = new_run_paths(models_dir or "models", plots_dir or "plots", name or config.env_id, config)
+        return paths, handle, None, None
+    paths, handle, note, in_place = resume_paths(checkpoint.path, config, models_dir, plots_dir, name, held)
+    saved = checkpoint.record["log"]
+    if not in_place:  # a new run: its best.keras and its checkpoints start afresh
+        standing = saved["standing"]
+        fresh = Standing(screened_at=standing["screened_at"], solved_at=standing["solved_at"])
+        saved = saved | {"checkpoints": [], "standing": dataclasses.asdict(fresh)}
+    return paths, handle, note, saved
+
+
+def run_to_its_end(config: Settings, checkpoint: Checkpoint | None, log: RunLog, caught: list[int]) -> None:
+    """Train until the budget, the early stop or a signal, then save whatever comes: the checkpoint, CSV, plot."""
+    run = new_run(config)
+    if checkpoint is not None:
+        resume_run(run, log, checkpoint)
+    train(run, log)
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)  # the saves that follow finish, whatever comes
+    ended = run.env_steps >= config.total_steps or run.episodes >= config.episodes
+    if caught and not (ended or config.early_stop and log.solved_step):  # one after the last step changes nothing
+        log.signal = caught[0]
+    log.finish(run)
+    run.envs.close()
+
+
+def check_resume(config: Settings, checkpoint: Checkpoint) -> None:
     """Refuse, before anything is written, a resume that cannot go on with these settings."""
-    name, saved, steps, episodes = checkpoint.name, record["config"], record["env_steps"], record["episodes"]
+    record = checkpoint.record
+    name, saved, steps, episodes = checkpoint.path.name, record["config"], record["env_steps"], record["episodes"]
     for field, had in (("env_id", saved["env_id"]), ("hidden_units", tuple(saved["hidden_units"]))):
         if getattr(config, field) != had:
-            raise ValueError(f"--{field.replace('_', '-')} gives {getattr(config, field)}, but {name}'s network was "
-                             f"made for {had}: drop the flag to resume it, or train a new run.")  # fmt: skip
+            raise ValueError(
+                f"--{field.replace('_', '-')} gives {getattr(config, field)}, but {name}'s network was "
+                f"made for {had}: drop the flag to resume it, or train a new run."
+            )
     if steps % config.num_envs:  # train_every counts in steps of all envs together
         raise ValueError(f"--num-envs {config.num_envs} does not fit {name}: its {steps} env steps are not a multiple.")
     if record["log"]["standing"]["solved_at"] is not None and config.early_stop:
-        raise ValueError(f"{name} comes from a run that passed its check and so stops there; pass --no-early-stop "
-                         "to train it on with the solved_* step sizes.")  # fmt: skip
+        raise ValueError(
+            f"{name} comes from a run that passed its check and so stops there; pass --no-early-stop "
+            "to train it on with the solved_* step sizes."
+        )
     at_end = steps == last_step(config) or episodes == config.episodes
     if steps > last_step(config) or episodes > config.episodes or at_end and record["log"]["last_eval_step"] == steps:
-        raise ValueError(f"{name} is at episode {episodes}, env step {steps}: at or past the budget; raise "
-                         "--episodes or --total-steps to train on.")  # fmt: skip
+        raise ValueError(
+            f"{name} is at episode {episodes}, env step {steps}: at or past the budget; raise "
+            "--episodes or --total-steps to train on."
+        )
 
 
 # ---- Saving and resuming ------------------------------------------------------------------
@@ -929,6 +1095,42 @@ def state_path(checkpoint: Path) -> Path:
     return checkpoint.with_suffix(".state.npz")
 
 
+CHECKPOINT_FORMAT = 2  # what a state file holds, as save_checkpoint writes it; 1: before this number was written
+
+
+def weights_digest(weights: list[np.ndarray]) -> str:
+    """The SHA-256 of a network's weights: a state file names the .keras file saved with it by this digest."""
+    return hashlib.sha256(b"".join(np.ascontiguousarray(w).tobytes() for w in weights)).hexdigest()
+
+
+@dataclasses.dataclass
+class Checkpoint:
+    """A checkpoint to resume, read and checked once: NAME.keras, and the arrays and record of its state file."""
+
+    path: Path
+    arrays: dict[str, np.ndarray]
+    record: dict
+
+    @classmethod
+    def read(cls, path: str | os.PathLike) -> Checkpoint:
+        return cls(Path(path), *read_state(Path(path)))
+
+    @property
+    def settings(self) -> Settings:
+        saved = self.record["config"]
+        return Settings(**saved | {"hidden_units": tuple(saved["hidden_units"])})
+
+    def load_weights(self) -> None:
+        """The Q-network's weights (TensorFlow loaded), refused where they are not those its state was saved with."""
+        weights = load_q_network(self.path).get_weights()
+        if weights_digest(weights) != self.record["q_digest"]:
+            raise ValueError(
+                f"{self.path} and {state_path(self.path).name} were saved at different moments (a save "
+                "cut short): resume from another checkpoint of the run."
+            )
+        self.arrays["q_network"] = weights
+
+
 def save_checkpoint(path: Path, run: Run, log_state: dict, tensorboard: bool) -> None:
     """Write `path` and its resume state beside it (the state first: a .keras file is whole only with its state)."""
     agent, memory, envs = run.agent, run.memory, run.envs.unwrapped.envs
@@ -939,39 +1141,63 @@ def save_checkpoint(path: Path, run: Run, log_state: dict, tensorboard: bool) ->
     arrays |= {f"memory_{name}": np.array(c, d) for name, c, d in zip(Transition._fields, columns, dtypes)}
     # Each env's episode in progress: classic-control envs keep their physics in `.state` (Box2D's keep it elsewhere,
     # and their episodes restart on resume), its random stream, and the return and length so far.
-    episodes = [{"state": env.unwrapped.state.tolist(), "rng": env.unwrapped.np_random.bit_generator.state,
-                 "return": float(run.envs.episode_returns[i]), "length": int(run.envs.episode_lengths[i])}
-                for i, env in enumerate(envs)
-                if isinstance(getattr(env.unwrapped, "state", None), np.ndarray)]  # fmt: skip
-    record = {"config": dataclasses.asdict(run.config), "tensorboard": tensorboard, "env_steps": run.env_steps,
-              "episodes": run.episodes, "loss": run.loss, "mean_q": run.mean_q, "log": log_state,
-              "exploration_rng": run.rng.bit_generator.state, "replay_rng": memory.rng.bit_generator.state,
-              "envs": episodes if len(episodes) == len(envs) else None}  # fmt: skip
+    episodes = [
+        {
+            "state": env.unwrapped.state.tolist(),
+            "rng": env.unwrapped.np_random.bit_generator.state,
+            "return": float(run.envs.episode_returns[i]),
+            "length": int(run.envs.episode_lengths[i]),
+        }
+        for i, env in enumerate(envs)
+        if isinstance(getattr(env.unwrapped, "state", None), np.ndarray)
+    ]
+    record = {
+        "config": dataclasses.asdict(run.config),
+        "tensorboard": tensorboard,
+        "env_steps": run.env_steps,
+        "episodes": run.episodes,
+        "loss": run.loss,
+        "mean_q": run.mean_q,
+        "log": log_state,
+        "exploration_rng": run.rng.bit_generator.state,
+        "replay_rng": memory.rng.bit_generator.state,
+        "envs": episodes if len(episodes) == len(envs) else None,
+        "format": CHECKPOINT_FORMAT,
+        "q_digest": weights_digest(agent.q_network.get_weights()),
+    }
     arrays |= {"observations": run.states, "record": np.array(json.dumps(record))}
-    atomic_write(state_path(path), lambda tmp: np.savez(open(tmp, "wb"), **arrays))  # noqa: SIM115
+    atomic_write(state_path(path), lambda tmp: np.savez(tmp, **arrays))  # tmp ends in .npz: kept as it is
     atomic_write(path, agent.q_network.save)
 
 
 def read_state(checkpoint: Path) -> tuple[dict[str, np.ndarray], dict]:
-    """The arrays and the JSON record saved beside a checkpoint."""
+    """The arrays and the JSON record saved beside a checkpoint, refused where another version wrote them."""
     sidecar = state_path(checkpoint)
     if not checkpoint.is_file():
         raise ValueError(f"checkpoint {checkpoint} does not exist.")
     if not sidecar.is_file():
         raise ValueError(f"{checkpoint} has no {sidecar.name} beside it, so it cannot be resumed (play can play it).")
+    damaged = f"{sidecar} is damaged (a save cut short?): resume from another checkpoint of the run (a new run)."
     try:
         with np.load(sidecar, allow_pickle=False) as state:
             arrays = {name: state[name] for name in state.files}
         record = json.loads(str(arrays.pop("record")))
-        record["log"]["standing"]  # that of this version of the script
-        return arrays, record
+        version = record.get("format", 1)
     except Exception:
-        raise ValueError(f"{sidecar} is damaged (a save cut short?) or not written by this version of the script: "
-                         "resume from another checkpoint of the run, which starts a new run.") from None  # fmt: skip
+        raise ValueError(damaged) from None
+    if version != CHECKPOINT_FORMAT:
+        raise ValueError(
+            f"{checkpoint} was saved by another version of this script (checkpoint format {version}, "
+            f"this one reads {CHECKPOINT_FORMAT}): play can still play it, or train a new run."
+        )
+    if not isinstance(record.get("log"), dict) or "standing" not in record["log"] or "q_digest" not in record:
+        raise ValueError(damaged)
+    return arrays, record
 
 
-def resume_run(run: Run, log: RunLog, checkpoint: Path, arrays: dict[str, np.ndarray], record: dict) -> None:
+def resume_run(run: Run, log: RunLog, checkpoint: Checkpoint) -> None:
     """Load a checkpoint (checked by check_resume) into a fresh run: every weight, counter and random stream."""
+    arrays, record = checkpoint.arrays, checkpoint.record
     agent, config, envs, snapshot = run.agent, run.config, run.envs.unwrapped.envs, record["envs"]
     try:
         agent.q_network.set_weights(arrays["q_network"])
@@ -983,8 +1209,9 @@ def resume_run(run: Run, log: RunLog, checkpoint: Path, arrays: dict[str, np.nda
             run.memory.store(*transition)
         run.rng.bit_generator.state = record["exploration_rng"]
         run.memory.rng.bit_generator.state = record["replay_rng"]
-        run.env_steps, run.episodes, run.loss, run.mean_q = (record[k] for k in ("env_steps", "episodes", "loss",
-                                                                                 "mean_q"))  # fmt: skip
+        run.env_steps, run.episodes, run.loss, run.mean_q = (
+            record[k] for k in ("env_steps", "episodes", "loss", "mean_q")
+        )
         for i, (env, saved) in enumerate(zip(envs, snapshot if snapshot and len(snapshot) == len(envs) else [])):
             env.unwrapped.state = np.array(saved["state"])
             env.unwrapped.np_random.bit_generator.state = saved["rng"]
@@ -992,14 +1219,16 @@ def resume_run(run: Run, log: RunLog, checkpoint: Path, arrays: dict[str, np.nda
             run.envs.episode_returns[i], run.envs.episode_lengths[i] = saved["return"], saved["length"]
             run.states = arrays["observations"].astype(run.states.dtype)
     except (KeyError, ValueError, TypeError):
-        raise ValueError(f"cannot resume from {checkpoint}: its saved state does not fit this run.") from None
+        raise ValueError(f"cannot resume from {checkpoint.path}: its saved state does not fit this run.") from None
     if not (snapshot and len(snapshot) == len(envs)):
-        log.say(f"note: the episodes in progress at {checkpoint.name} could not be restored; they restart.")
+        log.say(f"note: the episodes in progress at {checkpoint.path.name} could not be restored; they restart.")
     if log.solved_step is not None:
         log.slow_down(run)
-        log.say(f"note: this run passed its check at env step {log.solved_step}, so it trains on with learning rate "
-                f"{config.solved_learning_rate:g} and target tau {config.solved_target_tau:g} (the solved_* "
-                "settings; learning_rate and target_tau apply before a check)")  # fmt: skip
+        log.say(
+            f"note: this run passed its check at env step {log.solved_step}, so it trains on with learning rate "
+            f"{config.solved_learning_rate:g} and target tau {config.solved_target_tau:g} (the solved_* "
+            "settings; learning_rate and target_tau apply before a check)"
+        )
 
 
 def find_checkpoint(path: str | os.PathLike, to_resume: bool) -> Path:
@@ -1086,28 +1315,63 @@ def plot_rewards(rows: list[dict], threshold: float | None, checkpoints: list[in
 # ---- Playing a checkpoint: headless, into a GIF, or in a window -----------------------------
 def check_play(episodes: int, seed: int, max_steps: int | None, gif: str | None, human: bool) -> None:
     """Refuse, in one sentence, what play cannot do."""
-    has_display = not sys.platform.startswith("linux") or os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
     for wrong, why in [
         (human and gif, "give --human or --gif, not both."),
-        (human and not has_display, "--human needs a display and none was found (DISPLAY is not set): play "
-                                    "headless, or write an animation with --gif PATH."),
+        (
+            human and not window_opens(),
+            f"--human needs a display and none could be opened ({display()}): play headless, or write an "
+            "animation with --gif PATH.",
+        ),
         (episodes <= 0, f"--episodes must be a positive whole number, got {episodes}."),
         (max_steps is not None and max_steps <= 0, f"--max-steps must be a positive whole number, got {max_steps}."),
         (seed < 0, f"--seed must be a whole number of at least 0, got {seed}."),
-        (gif is not None and (not gif or Path(gif).is_dir() or not Path(gif).resolve().parent.is_dir()),
-         f"--gif {gif or repr(gif)} must name a file in a folder that exists, such as plots/agent.gif."),
-        (gif and Path(gif).is_file() and Path(gif).suffix.lower() != ".gif",
-         f"--gif {gif} is a file that is not a GIF: name a new file, or a GIF to replace."),
-        (gif and any((Path(gif).resolve().parent / mark).exists() for mark in ("run.json", OWNER)),
-         f"--gif {gif} lies in a run's folder, which holds only what its run writes: name a file elsewhere."),
-    ]:  # fmt: skip
+        (
+            gif is not None and (not gif or Path(gif).is_dir() or not Path(gif).resolve().parent.is_dir()),
+            f"--gif {gif or repr(gif)} must name a file in a folder that exists, such as plots/agent.gif.",
+        ),
+        (
+            gif and Path(gif).is_file() and Path(gif).suffix.lower() != ".gif",
+            f"--gif {gif} is a file that is not a GIF: name a new file, or a GIF to replace.",
+        ),
+        (
+            gif and any((Path(gif).resolve().parent / mark).exists() for mark in ("run.json", OWNER)),
+            f"--gif {gif} lies in a run's folder, which holds only what its run writes: name a file elsewhere.",
+        ),
+    ]:
         if wrong:
             raise ValueError(why)
 
 
-def play(checkpoint: str | None, env_id: str | None = None, episodes: int = 10, seed: int = PLAY_SEED,
-         max_steps: int | None = None, gif: str | None = None, human: bool = False,
-         echo=print) -> list[float]:  # fmt: skip
+def display() -> str:
+    where = [f"{name}={os.environ[name]}" for name in ("DISPLAY", "WAYLAND_DISPLAY") if os.environ.get(name)]
+    return ", ".join(where) or "DISPLAY is not set"
+
+
+def window_opens() -> bool:
+    """Whether pygame, which draws Gymnasium's windows, opens a real one: where it cannot, it draws offscreen."""
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    with quiet_stderr():  # SDL's notes on each video driver it tries
+        import pygame
+
+        try:
+            pygame.display.init()
+            return pygame.display.get_driver() not in ("offscreen", "dummy")
+        except pygame.error:
+            return False
+        finally:
+            pygame.display.quit()
+
+
+def play(
+    checkpoint: str | None,
+    env_id: str | None = None,
+    episodes: int = 10,
+    seed: int = PLAY_SEED,
+    max_steps: int | None = None,
+    gif: str | None = None,
+    human: bool = False,
+    echo=print,
+) -> list[float]:
     """Replay a checkpoint (or the random agent with checkpoint=None) with its greedy policy.
 
     Headless by default, every episode side by side; `human` shows them one after another in a window, in real
@@ -1118,11 +1382,8 @@ def play(checkpoint: str | None, env_id: str | None = None, episodes: int = 10, 
     env_id = env_id or "CartPole-v1"
     make_single_env(env_id).close()  # refuses an env this DQN cannot drive
     envs = evaluation_envs(env_id, 1 if human else episodes, max_steps, "human" if human else gif and "rgb_array")
-    if checkpoint is None:
-        rng = np.random.default_rng(seed)
-        policy = lambda states: rng.integers(envs.single_action_space.n, size=len(states))  # noqa: E731
-    else:
-        policy = greedy_policy(load_q_network(checkpoint, envs))
+    rng, n = np.random.default_rng(seed), envs.single_action_space.n  # the random agent's, where no checkpoint
+    policy = greedy_policy(load_q_network(checkpoint, envs)) if checkpoint else lambda s: rng.integers(n, size=len(s))
     frames = [] if gif else None
     if human:  # one window, one episode after another
         returns = [run_episodes(policy, envs, seed + i)[0] for i in range(episodes)]
@@ -1132,16 +1393,20 @@ def play(checkpoint: str | None, env_id: str | None = None, episodes: int = 10, 
     for i, episode_return in enumerate(returns, 1):
         echo(f"episode {i}: return {episode_return:g}")
     echo(f"mean return {np.mean(returns):.1f} over {episodes} episodes (seed {seed})")
-    if gif:  # every second frame at half size, in real time
-        from PIL import Image  # Pillow comes with matplotlib
-
-        images = [Image.fromarray(frame) for frame in frames[::2]]
-        images = [image.resize((image.width // 2, image.height // 2)) for image in images]
-        duration = 2000 / envs.metadata.get("render_fps", 50)
-        atomic_write(Path(gif), lambda tmp: images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
-                                                           duration=duration, loop=0))  # fmt: skip
+    if gif:
+        write_gif(Path(gif), frames, envs.metadata.get("render_fps", 50))
         echo(f"wrote {gif}: the first episode, {len(frames) - 1} steps")
     return returns
+
+
+def write_gif(path: Path, frames: list[np.ndarray], fps: float) -> None:
+    """Every second frame at half size, in real time."""
+    from PIL import Image  # Pillow comes with matplotlib
+
+    images = [Image.fromarray(frame) for frame in frames[::2]]
+    images = [image.resize((image.width // 2, image.height // 2)) for image in images]
+    options = {"format": "GIF", "save_all": True, "append_images": images[1:], "duration": 2000 / fps, "loop": 0}
+    atomic_write(path, lambda tmp: images[0].save(tmp, **options))
 
 
 # ---- The command line: every Settings field is a flag of the same name, read before TensorFlow loads ----
@@ -1150,8 +1415,11 @@ def field_docs(cls) -> dict[str, str]:
     docs = {}
     for klass in reversed(cls.__mro__[:-1]):
         body = ast.parse(inspect.getsource(klass)).body[0].body
-        docs |= {a.target.id: b.value.value for a, b in zip(body, body[1:]) if isinstance(a, ast.AnnAssign)
-                 and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)}  # fmt: skip
+        docs |= {
+            a.target.id: b.value.value
+            for a, b in zip(body, body[1:])
+            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)
+        }
     return docs
 
 
@@ -1165,21 +1433,45 @@ class Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(description="Deep Q-learning on CartPole-v1 with TensorFlow/Keras.")
     commands = parser.add_subparsers(dest="command", required=True)
-    t = commands.add_parser("train", help="train a DQN", description=(
-        "Train a DQN. Each run gets folders of its own, MODELS_DIR/NAME_N and PLOTS_DIR/NAME_N (N counts up from 1): "
-        "checkpoints episode_NNNN.keras and best.keras (the best greedy evaluation so far) in the first, the log "
-        "training_log.csv and the plot rewards.png in the second."))  # fmt: skip
-    t.add_argument("--preset", choices=sorted(PRESETS),
-                   help="starting hyperparameters: ours (default) or the article's (article)")  # fmt: skip
+    add_train_command(commands)
+    p = commands.add_parser("play", help="replay a checkpoint with its greedy policy (headless, or --human)")
+    p.add_argument("checkpoint", nargs="?", help="a .keras file, e.g. models/cartpole_dqn.keras, or a run's folder")
+    p.add_argument("--random", action="store_true", help="play the random agent instead")
+    p.add_argument("--env", help="environment id (default: the one the checkpoint was trained on, else CartPole-v1)")
+    p.add_argument("--episodes", type=int, default=10, help="episodes to play (default: 10)")
+    p.add_argument("--seed", type=int, default=PLAY_SEED, help="the episodes' seed (default: one no training uses)")
+    p.add_argument("--max-steps", type=int, help="episode step limit, e.g. 5000 to lift CartPole's 500")
+    p.add_argument("--gif", metavar="PATH", help="write an animation of the first episode")
+    p.add_argument("--human", action="store_true", help="watch the episodes in a window (needs a display)")
+    return parser
+
+
+def add_train_command(commands) -> None:
+    """The train command's own flags, then one flag for each Settings field, its docstring its help."""
+    t = commands.add_parser(
+        "train",
+        help="train a DQN",
+        description=(
+            "Train a DQN. Each run gets folders of its own, MODELS_DIR/NAME_N and PLOTS_DIR/NAME_N (N counts up from "
+            "1): checkpoints episode_NNNN.keras and best.keras (the best greedy evaluation so far) in the first, the "
+            "log training_log.csv and the plot rewards.png in the second."
+        ),
+    )
+    t.add_argument(
+        "--preset", choices=sorted(PRESETS), help="starting hyperparameters: ours (default) or the article's (article)"
+    )
     t.add_argument("--models-dir", help="where the runs' checkpoint folders go (default: models)")
     t.add_argument("--plots-dir", help="where the runs' log and plot folders go (default: plots)")
     t.add_argument("--name", help="the run's name, before its number (default: the env id, as in CartPole-v1_1)")
-    t.add_argument("--resume", metavar="CHECKPOINT",
-                   help="continue a run exactly where a checkpoint left it (weights, target network, optimizer, "
-                        "replay memory, random streams, episodes in progress, the CSV); a run's folder means its "
-                        "latest checkpoint, which goes on in the run's own folders. From any other checkpoint, or "
-                        "with --name/--models-dir/--plots-dir, it is a new run. Its saved settings apply, flags "
-                        "given override them")  # fmt: skip
+    t.add_argument(
+        "--resume",
+        metavar="CHECKPOINT",
+        help="continue a run exactly where a checkpoint left it (weights, target network, optimizer, "
+        "replay memory, random streams, episodes in progress, the CSV); a run's folder means its "
+        "latest checkpoint, which goes on in the run's own folders. From any other checkpoint, or "
+        "with --name/--models-dir/--plots-dir, it is a new run. Its saved settings apply, flags "
+        "given override them",
+    )
     t.add_argument(
         "--tensorboard",
         action=argparse.BooleanOptionalAction,
@@ -1195,26 +1487,15 @@ def build_parser() -> argparse.ArgumentParser:
         help_text = f"{docs[f.name].rstrip('.')} (default: {getattr(defaults, f.name)})".replace("%", "%%")
         t.add_argument(*names, **kind, dest=f.name, help=help_text)
 
-    p = commands.add_parser("play", help="replay a checkpoint with its greedy policy (headless, or --human)")
-    p.add_argument("checkpoint", nargs="?", help="a .keras file, e.g. models/cartpole_dqn.keras, or a run's folder")
-    p.add_argument("--random", action="store_true", help="play the random agent instead")
-    p.add_argument("--env", help="environment id (default: the one the checkpoint was trained on, else CartPole-v1)")
-    p.add_argument("--episodes", type=int, default=10, help="episodes to play (default: 10)")
-    p.add_argument("--seed", type=int, default=PLAY_SEED, help="the episodes' seed (default: one no training uses)")
-    p.add_argument("--max-steps", type=int, help="episode step limit, e.g. 5000 to lift CartPole's 500")
-    p.add_argument("--gif", metavar="PATH", help="write an animation of the first episode")
-    p.add_argument("--human", action="store_true", help="watch the episodes in a window (needs a display)")
-    return parser
 
-
-def config_from_args(args) -> Settings:
+def config_from_args(args, checkpoint: Checkpoint | None = None) -> Settings:
+    """The settings of a train command: its preset's, or those its checkpoint was trained with, then its flags."""
     if args.resume and args.preset:
-        raise ValueError("--preset does not go with --resume: a resume trains on with its run's settings (flags "
-                         "given override them).")  # fmt: skip
-    base = PRESETS[args.preset or "default"]
-    if args.resume:  # the settings the checkpoint was trained with
-        saved = read_state(args.resume)[1]["config"]
-        base = Settings(**saved | {"hidden_units": tuple(saved["hidden_units"])})
+        raise ValueError(
+            "--preset does not go with --resume: a resume trains on with its run's settings (flags "
+            "given override them)."
+        )
+    base = checkpoint.settings if checkpoint else PRESETS[args.preset or "default"]
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings) if getattr(args, f.name) is not None}
     if args.hidden_units is not None:  # none at all: a linear Q
         given["hidden_units"] = tuple(args.hidden_units)
@@ -1243,6 +1524,19 @@ def command_line(*words) -> str:
     return subprocess.list2cmdline(map(str, words)) if os.name == "nt" else shlex.join(map(str, words))
 
 
+@contextlib.contextmanager
+def quiet_stderr():
+    """What C and C++ libraries print to stderr while they load goes nowhere."""
+    stderr, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 2)
+    try:
+        yield
+    finally:
+        os.dup2(stderr, 2)
+        os.close(stderr)
+        os.close(devnull)
+
+
 def load_tensorflow() -> None:
     """Import TensorFlow (seconds) without the C++ notes it prints as it loads, whatever TF_CPP_MIN_LOG_LEVEL says.
 
@@ -1258,61 +1552,92 @@ def load_tensorflow() -> None:
             if os.access(cache, os.W_OK):
                 os.environ["TF_XLA_FLAGS"] = f"{flags} --tf_xla_persistent_cache_directory={cache}".strip()
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    stderr, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 2)
-    try:
+    with quiet_stderr():
         import keras
         import tensorflow as tf
         from keras import layers
-    finally:
-        os.dup2(stderr, 2)
-        os.close(stderr)
-        os.close(devnull)
     with contextlib.suppress(RuntimeError):  # fixed already where TensorFlow ran an op before this
         tf.config.threading.set_intra_op_parallelism_threads(1)  # one thread per pool: the network is tiny,
         tf.config.threading.set_inter_op_parallelism_threads(1)  # and a run repeats bit for bit
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
+        args = build_parser().parse_args(argv)
         if args.command == "play":
-            if args.random == (args.checkpoint is not None):
-                raise ValueError("give either a CHECKPOINT to play or --random, not both or neither.")
-            check_play(args.episodes, args.seed, args.max_steps, args.gif, args.human)
-            checkpoint = args.checkpoint and find_checkpoint(args.checkpoint, to_resume=False)
-            load_tensorflow()
-            try:
-                play(checkpoint, args.env, args.episodes, args.seed, args.max_steps, args.gif, args.human, echo)
-            except OSError as error:  # the GIF: a full disk, a folder that cannot be written
-                print(f"error: could not write {error.filename} ({error.strerror}).", file=sys.stderr)
-                return 1
-            return 0
-        args.resume = args.resume and find_checkpoint(args.resume, to_resume=True)
-        if args.resume == "":
-            raise ValueError("--resume needs a checkpoint (a .keras file) or a run's folder, got ''.")
-        config = config_from_args(args)
-        check_settings(config)
-        load_tensorflow()
-        log = train_and_save(config, args.models_dir, args.plots_dir, args.resume, not args.quiet, args.tensorboard,
-                             args.name)  # fmt: skip
+            return play_command(args)
+        log = train_command(args)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # Ctrl-C while playing or starting up: nothing to save
         return 130
-    # The command that resumes: the interpreter (relative where shorter) and the script as this command ran them.
+    return report(args, log)
+
+
+def play_command(args) -> int:
+    if args.random == (args.checkpoint is not None):
+        raise ValueError("give either a CHECKPOINT to play or --random, not both or neither.")
+    check_play(args.episodes, args.seed, args.max_steps, args.gif, args.human)
+    checkpoint = args.checkpoint and find_checkpoint(args.checkpoint, to_resume=False)
+    load_tensorflow()
+    try:
+        play(checkpoint, args.env, args.episodes, args.seed, args.max_steps, args.gif, args.human, echo)
+    except OSError as error:  # the GIF: a full disk, a folder that cannot be written
+        print(f"error: could not write {error.filename} ({error.strerror}).", file=sys.stderr)
+        return 1
+    return 0
+
+
+def train_command(args) -> RunLog:
+    """Train: a resume's run locked first, then its checkpoint read once; the settings; TensorFlow; the run."""
+    checkpoint, held = None, None
+    if args.resume == "":
+        raise ValueError("--resume needs a checkpoint (a .keras file) or a run's folder, got ''.")
+    try:
+        if args.resume:
+            held = hold_run(Path(args.resume), args.name or args.models_dir or args.plots_dir)
+            checkpoint = Checkpoint.read(find_checkpoint(args.resume, to_resume=True))
+        config = config_from_args(args, checkpoint)
+        check_settings(config)
+        load_tensorflow()
+        return train_and_save(
+            config, args.models_dir, args.plots_dir, checkpoint, not args.quiet, args.tensorboard, args.name, held
+        )
+    finally:
+        if held is not None:
+            held.close()
+
+
+def report(args, log: RunLog) -> int:
+    """The train command's last lines and its exit status, whatever signal comes now: all is saved."""
+    previous = {s: signal.signal(s, signal.SIG_IGN) for s in STOP_SIGNALS}
+    try:
+        return last_lines(args, log)
+    finally:
+        for s, old in previous.items():
+            signal.signal(s, old)
+
+
+def last_lines(args, log: RunLog) -> int:
+    """Print how the run ended; where it stopped early, the command that goes on from its last checkpoint."""
+    last = log.last_checkpoint
+    own = last is not None and last.parent.resolve() == log.paths.models_dir.resolve()
+    given = (("--name", args.name), ("--models-dir", args.models_dir), ("--plots-dir", args.plots_dir))
+    flags = [] if own else [word for flag, value in given if value for word in (flag, value)]  # to be a new run again
+    path = os.path.join(".", last) if str(last).startswith("-") else last  # not to be read as a flag
     quiet = ["--quiet"] if args.quiet else []
-    resume = command_line(shorter(sys.executable), sys.argv[0], "train", *quiet, "--resume", log.last_checkpoint)
-    again = f"continue with: {resume}"
+    # The command that resumes: the interpreter (relative where shorter) and the script as this command ran them.
+    again = f"continue with: {command_line(shorter(sys.executable), sys.argv[0], 'train', *quiet, '--resume', path)}"
+    again += f" {command_line(*flags)}" if flags else ""
     if log.save_error is not None:
-        kept = f"the run's last good checkpoint is {log.last_checkpoint}" if log.last_checkpoint else "no checkpoint"
+        kept = f"the run's last good checkpoint is {last}" if own else f"{log.paths.name} saved no checkpoint yet"
+        kept += "" if own or last is None else f"; the one it started from, {last}, stays as it was"
         print(f"error: could not write {log.save_error.filename} ({log.save_error.strerror}); {kept}", file=sys.stderr)
-        echo(again if log.last_checkpoint else "train again once the disk has room")
+        echo(again if last else "train again once the disk has room")
         return 1
     if log.signal is not None:
-        echo(f"stopped by {signal.Signals(log.signal).name}: saved {log.last_checkpoint}, {log.paths.log} "
-             f"and {log.paths.plot}")  # fmt: skip
+        echo(f"stopped by {signal.Signals(log.signal).name}: saved {last}, {log.paths.log} and {log.paths.plot}")
         echo(again)
         return 128 + log.signal
     best = f"best greedy evaluation {log.standing.best_screen:.1f} at episode {log.best_episode}"

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import dqn_cartpole as dqn  # noqa: E402
+import dqn_cartpole as dqn
 
 SCRIPT = Path(dqn.__file__)
 RUN = "CartPole-v1_1"  # each try trains into fresh folders: m/RUN and p/RUN

@@ -238,6 +238,35 @@ def test_closing_the_terminal_saves_as_sigterm_does(tmp_path):
     check_stopped(process, signal.SIGHUP, 129, models, plots)
 
 
+def test_under_nohup_a_closed_terminal_does_not_stop_the_run(tmp_path):
+    """`nohup python dqn_cartpole.py train &`: the hangup nohup was asked to ignore stays ignored."""
+    process, models, plots = start_training(["nohup", sys.executable, str(SCRIPT)], tmp_path, tmp_path)
+    process.send_signal(signal.SIGHUP)
+    stdout, stderr = process.communicate(timeout=300)
+    assert process.returncode == 0 and "Traceback" not in stderr, stderr
+    assert stdout.strip().splitlines()[-2].startswith("done: CartPole-v1_1, "), stdout
+
+
+@pytest.mark.parametrize("delay", [0.1, 0.25, 0.5, 1.0, 2.0])
+def test_ctrl_c_while_the_script_starts_ends_it_in_silence(tmp_path, delay):
+    """While Python, NumPy, Gymnasium and TensorFlow load: exit 130, no traceback, no run left half made."""
+    process = subprocess.Popen(
+        [sys.executable, str(SCRIPT), "train", *TINY],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=headless_env(),
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # as a terminal has it
+    time.sleep(delay)
+    process.send_signal(signal.SIGINT)
+    stdout, stderr = process.communicate(timeout=300)
+    assert process.returncode == 130 and stderr == "", (delay, stderr)
+    if (tmp_path / "models").exists():  # it had begun the run: stopped and saved as any Ctrl-C in training
+        assert stdout.strip().splitlines()[-1].startswith("continue with: "), stdout
+
+
 def test_a_reader_that_stops_reading_never_stops_training(tmp_path):
     """`train ... | head -1`: the lines after the first go nowhere; training, best.keras and the log all finish."""
     first = subprocess.run([sys.executable, str(SCRIPT), "train", *TINY], cwd=tmp_path, capture_output=True,

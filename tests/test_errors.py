@@ -144,12 +144,16 @@ def test_a_mistyped_flag_value_gets_the_error_and_one_hint_not_the_usage():
     assert hint == "see: python dqn_cartpole.py train --help"
 
 
-def test_play_human_without_a_display_is_refused_in_one_line(monkeypatch, tmp_path):
+@pytest.mark.parametrize("display", [None, ":97"])  # none at all, or one no X server answers (an ssh -X gone)
+def test_play_human_without_a_display_is_refused_in_one_line(monkeypatch, tmp_path, display):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if display:
+        monkeypatch.setenv("DISPLAY", display)
+    shown = f"DISPLAY={display}" if display else "DISPLAY is not set"
     assert refused(["play", str(SHIPPED), "--human"], tmp_path) == (
-        "error: --human needs a display and none was found (DISPLAY is not set): play headless, "
-        "or write an animation with --gif PATH."
+        f"error: --human needs a display and none could be opened ({shown}): play headless, or write an animation"
+        " with --gif PATH."
     )
 
 
@@ -263,7 +267,25 @@ def test_a_read_only_run_folder_gets_one_line(tmpfs, monkeypatch):
     before = hashes(disk)
     code, out, err = main_lines(dqn.main, ["train", "--resume", str(models), "--total-steps", "1600", "--quiet"])
     no_traceback(code, out, err)
-    assert str(models) in err[0] and "read-only" in err[0].lower(), err
+    assert str(models.parent) in err[0] and "read-only" in err[0].lower(), err  # the new run it would be
+    assert hashes(disk) == before
+    elsewhere = disk.parent / "elsewhere"  # a new run, read from the read-only one, written elsewhere
+    code, out, err = main_lines(
+        dqn.main,
+        [
+            "train",
+            "--resume",
+            str(models),
+            "--total-steps",
+            "1600",
+            "--quiet",
+            "--models-dir",
+            str(elsewhere / "m"),
+            "--plots-dir",
+            str(elsewhere / "p"),
+        ],
+    )
+    assert code == 0 and "so this resume is a new run" in out[0], (code, out, err)
     assert hashes(disk) == before
 
 

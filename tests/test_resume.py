@@ -117,7 +117,7 @@ def test_the_state_file_holds_the_memory_in_order_and_no_pickle(tmp_path):
         (["--hidden-units", "32"], "network was made for (128, 128): drop the flag"),
         (["--env", "Acrobot-v1"], "--env-id gives Acrobot-v1, but episode_"),
         ("edit", "is damaged"),
-        ("older", "not written by this version of the script"),
+        ("older", "was saved by another version of this script (checkpoint format 1, this one reads 2)"),
         (["--num-envs", "48", "--train-every", "48"], "--num-envs 48 does not fit episode_"),
         (["--total-steps", "400", "--no-early-stop"], "at or past the budget; raise --episodes or --total-steps"),
         (["--episodes", "2", "--no-early-stop"], "is at episode "),
@@ -131,11 +131,11 @@ def test_a_state_that_does_not_fit_is_refused_in_one_line_and_nothing_is_lost(tm
     expected = f"{state} {expected}" if change == "edit" else expected  # a damaged state: named
     if change == "edit":
         state.write_bytes(state.read_bytes()[:1000])
-    elif change == "older":  # the record as versions before run folders wrote it
+    elif change == "older":  # the record as versions before the format's number wrote it
         with np.load(state, allow_pickle=False) as arrays:
             contents = {name: arrays[name] for name in arrays.files}
         record = json.loads(str(contents["record"]))
-        del record["log"]["standing"]
+        del record["format"]
         contents["record"] = np.array(json.dumps(record))
         with open(state, "wb") as file:
             np.savez(file, **contents)

@@ -2,6 +2,7 @@
 budgets that are exact, signals around the loop, TensorBoard."""
 
 import dataclasses
+import json
 import os
 import re
 import shutil
@@ -9,6 +10,7 @@ import signal
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import tensorflow as tf
 from conftest import SCRIPT, TINY, ScriptedEnv, hashes, headless_env, main_lines, run_cli
@@ -244,3 +246,84 @@ def test_tensorboard_scalars_mean_what_their_names_say(tmp_path):
     assert steps["eval/screen_return"] == [row["env_steps"] for row in log.rows if row["eval_return"] != ""]
     assert steps["eval/check_return"] == [400]
     assert steps["losses/td_loss"] == steps["losses/mean_max_q"] == steps["charts/episodic_return"]  # the last update's
+
+
+# ---- One checkpoint: its format, its two files from one moment, its run locked before its latest is read ------
+def rewrite_record(state, change) -> None:
+    with np.load(state, allow_pickle=False) as arrays:
+        contents = {name: arrays[name] for name in arrays.files}
+    record = json.loads(str(contents["record"]))
+    change(record)
+    contents["record"] = np.array(json.dumps(record))
+    with open(state, "wb") as file:
+        np.savez(file, **contents)
+
+
+def test_a_checkpoint_of_another_format_is_refused_in_one_line_and_still_plays(tmp_path):
+    log = dqn.train_and_save(SHORT, tmp_path / "m", tmp_path / "p", progress=False)
+    rewrite_record(dqn.state_path(log.last_checkpoint), lambda record: record.pop("format"))  # as before the number
+    before = hashes(tmp_path)
+    code, out, err = resume_lines([log.last_checkpoint, "--total-steps", "1600"])
+    assert code == 2 and len(err) == 1 and not out, (code, out, err)
+    assert err[0] == (
+        f"error: {log.last_checkpoint} was saved by another version of this script (checkpoint format 1,"
+        f" this one reads {dqn.CHECKPOINT_FORMAT}): play can still play it, or train a new run."
+    )
+    assert hashes(tmp_path) == before
+    code, out, err = main_lines(dqn.main, ["play", str(log.last_checkpoint), "--episodes", "1"])
+    assert code == 0 and out[-1].startswith("mean return "), (code, out, err)
+
+
+def test_a_model_and_a_state_from_two_moments_are_never_taken_as_a_pair(tmp_path):
+    """kill -9 between a checkpoint's two renames: a newer state beside an older model, and a temporary left over."""
+    log = dqn.train_and_save(SMALL, tmp_path / "m", tmp_path / "p", progress=False)
+    best, older = log.paths.best, sorted(log.paths.models_dir.glob("episode_*.keras"))[0]
+    shutil.copyfile(older, best)  # the model of one moment beside the state of another
+    (log.paths.models_dir / f".best.{os.getpid()}.tmp.keras").write_bytes(b"")  # what the killed save was writing
+    before = hashes(tmp_path)
+    code, out, err = resume_lines([best, "--total-steps", "3200", "--no-early-stop"])
+    assert code == 2 and len(err) == 1 and "best.keras and best.state.npz were saved at different moments" in err[0]
+    assert hashes(tmp_path) == before
+    code, out, err = resume_lines([log.paths.models_dir, "--total-steps", "3200", "--no-early-stop"])
+    assert code == 0 and out[0].startswith("resuming CartPole-v1_1 at "), (code, out, err)
+    assert not list(log.paths.models_dir.glob(".*.tmp.*"))  # the run's own command cleared the leftover
+
+
+def test_a_plots_folder_restored_without_its_dotfiles_says_how_to_make_it_the_runs_again(tmp_path):
+    log = dqn.train_and_save(SHORT, tmp_path / "m", tmp_path / "p", progress=False)
+    (log.paths.plots_dir / dqn.OWNER).unlink()  # cp backup/* plots/RUN: no .owner
+    code, out, err = resume_lines([log.paths.models_dir, "--total-steps", "1600"])
+    owner = log.paths.plots_dir / dqn.OWNER
+    assert code == 0 and f"has no {dqn.OWNER} file (to resume in place, write " in out[0] and "new run" in out[0], out
+    owner.write_text(str(log.paths.models_dir.resolve()))  # as the line says
+    code, out, err = resume_lines([log.paths.models_dir, "--total-steps", "2400"])
+    assert code == 0 and out[0].startswith("resuming CartPole-v1_1 at "), (code, out, err)
+
+
+def test_a_resume_started_while_its_run_finishes_waits_for_nothing_and_forks_nothing(tmp_path, monkeypatch):
+    """The run is locked before its latest checkpoint is read: a command that still holds it refuses the resume."""
+    log = dqn.train_and_save(SHORT, tmp_path / "m", tmp_path / "p", progress=False)
+    held = dqn.lock(log.paths.models_dir)  # the other command, finishing: it has saved, it still holds the run
+    try:
+        reads = []
+        monkeypatch.setattr(dqn, "read_state", lambda path, read=dqn.read_state: reads.append(path) or read(path))
+        code, out, err = resume_lines([log.paths.models_dir, "--total-steps", "1600"])
+        assert code == 2 and "in use" in err[0] and not reads, (code, out, err)  # refused before its latest is read
+    finally:
+        held.close()
+    assert sorted(p.name for p in (tmp_path / "m").iterdir()) == ["CartPole-v1_1"]
+
+
+def test_a_fork_that_saves_nothing_names_its_source_and_keeps_its_flags(tmp_path, monkeypatch):
+    log = dqn.train_and_save(SHORT, tmp_path / "m", tmp_path / "p", progress=False)
+    source = sorted(log.paths.models_dir.glob("episode_*.keras"))[0]
+
+    def full_disk(path, run, log_state, tensorboard):
+        raise OSError(28, "No space left on device", str(path))
+
+    monkeypatch.setattr(dqn, "save_checkpoint", full_disk)
+    other = tmp_path / "elsewhere"
+    code, out, err = resume_lines([source, "--total-steps", "1600", "--models-dir", other / "m", "--plots-dir",
+                                   other / "p"])  # fmt: skip
+    assert code == 1 and "saved no checkpoint yet; the one it started from, " in err[0] and str(source) in err[0], err
+    assert out[-1].startswith("continue with: ") and f"--models-dir {other / 'm'}" in out[-1], out
