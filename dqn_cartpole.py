@@ -836,17 +836,18 @@ class RunLog(Bookkeeping):
                     epsilon=round(epsilon, 4),
                 )
             )
-            self.scalars(
-                run.env_steps,
-                {
-                    "charts/episodic_return": episode_return,
-                    "charts/episodic_length": length,
-                    "charts/epsilon": epsilon,
-                    "charts/SPS": run.env_steps / seconds,
-                    "losses/td_loss": run.loss,
-                    "losses/mean_max_q": run.mean_q,
-                },
-            )
+        # One point per name and env step: the episodes that ended at it, the last update before it.
+        self.scalars(
+            run.env_steps,
+            {
+                "charts/episodic_return": np.mean(returns),
+                "charts/episodic_length": np.mean(lengths),
+                "charts/epsilon": epsilon,
+                "charts/SPS": run.env_steps / seconds,
+                "losses/td_loss": run.loss,
+                "losses/mean_max_q": run.mean_q,
+            },
+        )
         self.bar.update(run.env_steps - self.bar.n)
         mean20 = f"{np.mean(self.returns[-20:]):.0f}"
         self.bar.set_postfix(episode=run.episodes, ret=f"{returns[-1]:.0f}", mean20=mean20, eps=f"{epsilon:.2f}")

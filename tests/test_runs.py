@@ -222,7 +222,7 @@ def test_a_signal_in_the_last_step_leaves_the_run_finished(tmp_path, monkeypatch
     assert state["env_steps"] == 800 and state["log"]["last_eval_step"] == 800  # it ended with its evaluation
 
 
-# ---- TensorBoard: CleanRL's names, the loss once per update, the evaluations too ------------------------------
+# ---- TensorBoard: CleanRL's names, one point per name and step, the evaluations too ----------------------------
 def scalars(folder) -> dict[str, list[int]]:
     steps: dict[str, list[int]] = {}
     for events in folder.glob("events.out.tfevents.*"):
@@ -241,8 +241,8 @@ def test_tensorboard_scalars_mean_what_their_names_say(tmp_path):
     names = {"charts/episodic_return", "charts/episodic_length", "charts/epsilon", "charts/SPS", "losses/td_loss",
              "losses/mean_max_q", "eval/screen_return", "eval/check_return"}  # fmt: skip
     assert set(steps) == names
-    episodes = [row for row in log.rows if row["episode"] != ""]
-    assert steps["charts/episodic_return"] == steps["charts/episodic_length"] == [r["env_steps"] for r in episodes]
+    ended = sorted({row["env_steps"] for row in log.rows if row["episode"] != ""})  # 8 episodes end at each
+    assert steps["charts/episodic_return"] == steps["charts/episodic_length"] == ended  # one point per step
     assert steps["eval/screen_return"] == [row["env_steps"] for row in log.rows if row["eval_return"] != ""]
     assert steps["eval/check_return"] == [400]
     assert steps["losses/td_loss"] == steps["losses/mean_max_q"] == steps["charts/episodic_return"]  # the last update's
