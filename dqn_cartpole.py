@@ -59,8 +59,9 @@ STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SI
 def compiled(function):
     """`function` compiled by XLA, called with NumPy arrays: in Part 1, read `compiled(f)` as `f`, only faster.
 
-    A call into TensorFlow costs about a millisecond, more than a gradient step of this network: XLA fuses the
-    small layers into a few kernels, and a concrete function skips tf.function's matching of its arguments.
+    A call into TensorFlow has a fixed cost as large as a gradient step of this network or larger (notebook §11
+    measures both): XLA fuses the small layers into a few kernels, and a concrete function skips tf.function's
+    matching of its arguments.
     The first call fixes each argument's dtype and number of axes (the axes' sizes may vary) and compiles."""
     specs, concrete = None, None
 

@@ -117,7 +117,8 @@ def test_sitting_1_ends_before_the_engineering_begins():
     end = next(i for i, cell in enumerate(cells) if "**End of sitting 1.**" in cell.source)
     core = "".join(cell.source for cell in cells[:end])
     assert "## 9." in core and "## 10." not in core
-    assert "SeedSequence" not in core and "tf.range" not in core and "optimizer.build" not in core
+    # §7 shows learn's loop of K gradient steps (tf.range, read as a Python for); why it is compiled waits for §11
+    assert "SeedSequence" not in core and "optimizer.build" not in core and "XLA" not in core
 
 
 def part_1_pieces() -> list[tuple[str, bool, ast.AST]]:
