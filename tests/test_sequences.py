@@ -434,7 +434,7 @@ class CommandSequences(RuleBasedStateMachine):
         line that continues it; or, before the handler is set, killed with nothing of a run left behind."""
         runs = self.pristine()
         run = runs[pick % len(runs)] if kind == "resume" and runs else None
-        self.begin("interrupt", kind=kind if run else "new", run=run, signal=sig.name, delay=round(delay, 2))
+        self.begin("interrupt", starts=kind if run else "new", run=run, signal=sig.name, delay=round(delay, 2))
         if run is None:
             expected, saved, before_csv = self.next_name("CartPole-v1"), None, None
             argv = ["train", *LONG]
