@@ -463,8 +463,10 @@ class CommandSequences(RuleBasedStateMachine):
         wrote = bool(self.changed(before, after))
         if done.rc < 0 or (done.rc == 130 and not any(line.startswith("stopped by") for line in done.out)):
             # Before the run's handler is set (Ctrl-C: exit 130 in silence; SIGTERM and SIGHUP: their default, which
-            # ends the process), or after it is gone again, as the process exits. Never a traceback.
-            assert done.rc == (130 if sig == signal.SIGINT else -sig), (done.rc, done.stderr[-2000:])
+            # ends the process), or after it is gone again, as the process exits. Never a traceback. In the first
+            # milliseconds, before Python's own handler is set, SIGINT's default ends the process too (found by the
+            # long run: -2 after 2 ms), which a shell shows as 130 as well.
+            assert done.rc in ({130, -sig} if sig == signal.SIGINT else {-sig}), (done.rc, done.stderr[-2000:])
             traceback = "Traceback" in done.stderr
             assert not traceback, done.stderr[-3000:]
             self.say(
