@@ -700,10 +700,13 @@ def new_run_paths(models_root, plots_root, prefix: str, settings: Settings, resu
 
 def hold_run(path: Path, asked) -> object | None:
     """The lock of the run a resume names, taken before its latest checkpoint is read (so that it is the latest),
-    where the resume would go on in place; None where it cannot (not at home, a new run asked, read-only)."""
+    where the resume would go on in place; None where it cannot (not at home, a new run asked, read-only, or a
+    checkpoint that is not the latest: the latest never moves back to it, so that resume forks and reads only)."""
     folder = path if path.is_dir() else path.parent
-    home = read_run_file(folder).get("folder") == str(folder.resolve())
-    return lock(folder, must=False) if home and not asked else None
+    info = read_run_file(folder)
+    home = info.get("folder") == str(folder.resolve())
+    latest = path.is_dir() or find_checkpoint(path, to_resume=True).name == info.get("latest")
+    return lock(folder, must=False) if home and latest and not asked else None
 
 
 def resume_paths(checkpoint: Path, settings: Settings, models_root, plots_root, name: str | None, handle=None):
@@ -712,7 +715,7 @@ def resume_paths(checkpoint: Path, settings: Settings, models_root, plots_root, 
     was asked; else a new run, beside the source if that is at home. `handle`: the run's lock, if already taken."""
     folder, info = checkpoint.parent, read_run_file(checkpoint.parent)
     home, asked = info.get("folder") == str(folder.resolve()), name or models_root or plots_root
-    if handle is None and home and not asked:
+    if handle is None and home and not asked and checkpoint.name == info.get("latest"):
         handle = lock(folder, must=False)  # one command at a time: refused while another trains it
     info = read_run_file(folder) if handle else info  # as the last command on the run left it
     plots = Path(shorter(info["plots"])) if home else None

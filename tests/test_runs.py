@@ -289,6 +289,21 @@ def test_a_model_and_a_state_from_two_moments_are_never_taken_as_a_pair(tmp_path
     assert not list(log.paths.models_dir.glob(".*.tmp.*"))  # the run's own command cleared the leftover
 
 
+def test_a_resume_from_an_older_checkpoint_forks_while_another_command_holds_the_run(tmp_path):
+    """A fork only reads its source: two at once, or one beside the command that trains the run, both go on."""
+    log = dqn.train_and_save(SHORT, tmp_path / "m", tmp_path / "p", progress=False)
+    older = log.paths.models_dir / f"episode_{log.checkpoints[0]:04d}.keras"
+    held = dqn.lock(log.paths.models_dir)  # the other command: it trains the run, or is a fork still deciding
+    try:
+        before = hashes(log.paths.models_dir)
+        code, out, err = resume_lines([older, "--total-steps", "1600"])
+        assert code == 0 and "this resume is a new run, " in out[0], (code, out, err)
+        assert hashes(log.paths.models_dir) == before
+    finally:
+        held.close()
+    assert sorted(p.name for p in (tmp_path / "m").iterdir()) == ["CartPole-v1_1", "CartPole-v1_2"]
+
+
 def test_a_plots_folder_restored_without_its_dotfiles_says_how_to_make_it_the_runs_again(tmp_path):
     log = dqn.train_and_save(SHORT, tmp_path / "m", tmp_path / "p", progress=False)
     (log.paths.plots_dir / dqn.OWNER).unlink()  # cp backup/* plots/RUN: no .owner
