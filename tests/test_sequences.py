@@ -678,7 +678,11 @@ class CommandSequences(RuleBasedStateMachine):
         """Two commands started together on one run: each ends as one of its own would, at most one resumes the
         run in place, and the run's files are whole afterwards."""
         run = self.pristine()[pick % len(self.pristine())]
-        older = sorted(p.name for p in (self.dir / run.models).glob("*.keras") if p.name != run.latest)
+        older = sorted(  # the older checkpoints the machine left whole: a damaged one is resume_older's case
+            p.name
+            for p in (self.dir / run.models).glob("*.keras")
+            if p.name != run.latest and not {p.name, state_name(p.name)} & run.damaged.keys()
+        )
         pair = tuple("folder" if kind == "older" and not older else kind for kind in pair)
         self.begin("two_at_once", run=run, pair=pair, stagger=round(stagger, 2))
         budget, saved = self.budget(run.models / run.latest), self.checkpoint_rows(run.models / run.latest)
