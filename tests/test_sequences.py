@@ -34,8 +34,8 @@ from PIL import Image
 
 import dqn_cartpole as dqn
 
-STEPS = int(os.environ.get("DQN_SEQUENCE_STEPS", "6"))
-EXAMPLES = int(os.environ.get("DQN_SEQUENCE_EXAMPLES", "2"))
+STEPS = int(os.environ.get("DQN_SEQUENCE_STEPS", "8"))
+EXAMPLES = int(os.environ.get("DQN_SEQUENCE_EXAMPLES", "3"))
 SEED = os.environ.get("DQN_SEQUENCE_SEED")
 LOG = os.environ.get("DQN_SEQUENCE_LOG")
 KEEP = os.environ.get("DQN_SEQUENCE_KEEP") == "1"
