@@ -13,9 +13,16 @@ resume, the log and plot, play and the command line. The plumbing block below th
 
 from __future__ import annotations
 
+import signal
 import sys
 
-try:  # Ctrl-C while these load (about a second): nothing is written yet, so end quietly, exit 130
+# Ctrl-C while the modules below load (about a second) is noted, not raised (a KeyboardInterrupt raised inside one
+# of importlib's own callbacks would be lost), and the command then ends quietly with 130: nothing is written yet.
+loading_stopped: list[int] = []
+noting = __name__ == "__main__" and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+if noting:
+    signal.signal(signal.SIGINT, lambda signum, frame: loading_stopped.append(signum))
+try:
     import argparse
     import ast
     import contextlib
@@ -31,7 +38,6 @@ try:  # Ctrl-C while these load (about a second): nothing is written yet, so end
     import os
     import re
     import shlex
-    import signal
     import subprocess
     import time
     from collections import deque
@@ -41,7 +47,10 @@ try:  # Ctrl-C while these load (about a second): nothing is written yet, so end
     import gymnasium as gym
     import numpy as np
     from tqdm.auto import tqdm  # the notebook widget in Jupyter, a text bar in a shell
-except KeyboardInterrupt:
+finally:
+    if noting:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+if loading_stopped:
     sys.exit(130)
 
 # ======================================================================================
@@ -1557,10 +1566,15 @@ def load_tensorflow() -> None:
             if os.access(cache, os.W_OK):
                 os.environ["TF_XLA_FLAGS"] = f"{flags} --tf_xla_persistent_cache_directory={cache}".strip()
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    with quiet_stderr():
-        import keras
-        import tensorflow as tf
-        from keras import layers
+    try:
+        with quiet_stderr():
+            import keras
+            import tensorflow as tf
+            from keras import layers
+    except ImportError as error:  # Ctrl-C while a compiled module initialises: pybind11 raises this from it
+        if isinstance(error.__cause__, KeyboardInterrupt):
+            raise KeyboardInterrupt from None
+        raise
     with contextlib.suppress(RuntimeError):  # fixed already where TensorFlow ran an op before this
         tf.config.threading.set_intra_op_parallelism_threads(1)  # one thread per pool: the network is tiny,
         tf.config.threading.set_inter_op_parallelism_threads(1)  # and a run repeats bit for bit

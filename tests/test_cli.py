@@ -1,5 +1,6 @@
 """The command line as a user meets it: train and play as subprocesses, headless; signals; a Windows-like Python."""
 
+import builtins
 import csv
 import json
 import os
@@ -265,6 +266,26 @@ def test_ctrl_c_while_the_script_starts_ends_it_in_silence(tmp_path, delay):
     assert process.returncode == 130 and stderr == "", (delay, stderr)
     if (tmp_path / "models").exists():  # it had begun the run: stopped and saved as any Ctrl-C in training
         assert stdout.strip().splitlines()[-1].startswith("continue with: "), stdout
+
+
+@pytest.mark.parametrize("cause", [KeyboardInterrupt(), None])
+def test_ctrl_c_while_tensorflow_initialises_a_compiled_module_is_ctrl_c(monkeypatch, cause):
+    """pybind11 raises a KeyboardInterrupt in a module's initialisation as ImportError("initialization failed") from
+    it (the long stateful run met one): still Ctrl-C, exit 130 in silence; an ImportError of its own stays one."""
+    real_import = builtins.__import__
+
+    def interrupted_import(name, *args, **kwargs):
+        if name == "tensorflow":
+            raise ImportError("initialization failed") from cause
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", interrupted_import)
+    if cause is None:
+        with pytest.raises(ImportError, match="initialization failed"):
+            dqn.load_tensorflow()
+    else:
+        code, out, err = main_lines(dqn.main, ["play", "--random", "--episodes", "1"])
+        assert (code, out, err) == (130, [], [])
 
 
 def test_a_reader_that_stops_reading_never_stops_training(tmp_path):
