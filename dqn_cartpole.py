@@ -724,8 +724,8 @@ def resume_paths(checkpoint: Path, settings: Settings, models_root, plots_root, 
     was asked; else a new run, beside the source if that is at home. `handle`: the run's lock, if already taken."""
     folder, info = checkpoint.parent, read_run_file(checkpoint.parent)
     home, asked = info.get("folder") == str(folder.resolve()), name or models_root or plots_root
-    if handle is None and home and not asked and checkpoint.name == info.get("latest"):
-        handle = lock(folder, must=False)  # one command at a time: refused while another trains it
+    if handle is None:  # one command at a time: refused while another trains it
+        handle = hold_run(checkpoint, asked)
     info = read_run_file(folder) if handle else info  # as the last command on the run left it
     plots = Path(shorter(info["plots"])) if home else None
     owner = plots and (plots / OWNER).is_file() and (plots / OWNER).read_text()
