@@ -92,7 +92,7 @@ ALLOWED = {
     "(about 90 minutes)": "a reading time that cold readers estimated, no program's output",
     "about 45 minutes": "a reading time that cold readers estimated, no program's output",
     "about 35)": "a reading time that cold readers estimated, no program's output",
-    "(about 15), from the line": "a reading time that cold readers estimated, no program's output",
+    "straight through (about 15)": "a reading time that cold readers estimated, no program's output",
     "Python 3.11, 3.12 or 3.13": "the Python versions the install is checked on: versions, not figures",
 }
 
