@@ -221,15 +221,14 @@ class ReplayMemory:
         """`num_batches` mini-batches of distinct transitions each (as random.sample draws), stacked."""
         if batch_size > len(self):
             raise ValueError(f"cannot sample {batch_size} transitions from a memory holding {len(self)}.")
-        picks = np.concatenate([self.rng.choice(len(self), batch_size, replace=False) for _ in range(num_batches)])
-        picked = [self.transitions[i] for i in picks]  # the mini-batches' transitions, one batch after another
-        shape = (num_batches, batch_size)  # each field's array is cut into one row per mini-batch
+        picks = [self.rng.choice(len(self), batch_size, replace=False) for _ in range(num_batches)]
+        batches = [[self.transitions[i] for i in pick] for pick in picks]  # num_batches lists of batch_size transitions
+
+        def field(name: str, dtype=np.float32) -> np.ndarray:  # that field of each: (num_batches, batch_size, ...)
+            return np.array([[getattr(t, name) for t in batch] for batch in batches], dtype)
+
         return Batch(
-            states=np.array([t.state for t in picked]).reshape(*shape, -1),  # -1: the state's own 4 numbers
-            actions=np.array([t.action for t in picked], np.int32).reshape(shape),
-            next_states=np.array([t.next_state for t in picked]).reshape(*shape, -1),
-            rewards=np.array([t.reward for t in picked], np.float32).reshape(shape),
-            terminated=np.array([t.terminated for t in picked], np.float32).reshape(shape),
+            field("state"), field("action", np.int32), field("next_state"), field("reward"), field("terminated")
         )
 
 
