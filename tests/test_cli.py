@@ -135,7 +135,9 @@ def virtual_display():
     if shutil.which("Xvfb") is None or shutil.which("xwininfo") is None:
         pytest.skip("needs Xvfb and xwininfo (Debian's xvfb and x11-utils; .ci/run installs them)")
     display = f":{100 + os.getpid() % 400}"
-    server = subprocess.Popen(["Xvfb", display, "-screen", "0", "800x600x24", "-nolisten", "tcp"],
+    # -noreset: an X server whose last client leaves resets, dropping whoever connects meanwhile. Each xwininfo
+    # poll below is often that last client, and SDL, dropped, would draw the env's window offscreen in silence.
+    server = subprocess.Popen(["Xvfb", display, "-screen", "0", "800x600x24", "-nolisten", "tcp", "-noreset"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     deadline = time.time() + 20
     while subprocess.run(["xwininfo", "-root", "-display", display], capture_output=True).returncode != 0:
