@@ -70,7 +70,7 @@ ALLOWED = {
     "the article's 0.01": "the article's learning rate, quoted from the article",
     "the article's four of 16": "the article's network, four hidden layers of 16, quoted from the article",
     "the article's 160": "the article's memory length before training, quoted from the article",
-    "`batch_size` (the article's 16)": "the article's batch size, quoted from the article",
+    "(the article used 16)": "the article's batch size, quoted from the article",
     "starts at 0.4": "the article's first epsilon, quoted from the article",
     "best at episode 230 of 1000": "the article's result: its best of 1000 episodes, quoted from the article",
     # facts of CartPole-v1 as Gymnasium defines it, and of other envs and papers: no run changes them
@@ -90,6 +90,7 @@ ALLOWED = {
     "`--total-steps 200000`": "the room the prose suggests giving LunarLander: a flag for the reader's command",
     # the README's learner part
     "(about 80 minutes)": "a reading time that cold readers estimated, no program's output",
+    "(about 7 minutes)": "a reading time that cold readers estimated, no program's output",
     "about 45 minutes": "a reading time that cold readers estimated, no program's output",
     "about 35)": "a reading time that cold readers estimated, no program's output",
     "straight through (about 15)": "a reading time that cold readers estimated, no program's output",
