@@ -16,8 +16,8 @@ from __future__ import annotations
 import signal
 import sys
 
-# Ctrl-C while the modules below load (about a second) is noted, not raised (a KeyboardInterrupt raised inside one
-# of importlib's own callbacks would be lost), and the command then ends quietly with 130: nothing is written yet.
+# Ctrl-C while this file loads (its modules, about a second, then its definitions) is noted, not raised (a
+# KeyboardInterrupt raised inside one of importlib's own callbacks would be lost): `main` then ends quietly with 130.
 loading_stopped: list[int] = []
 noting = __name__ == "__main__" and signal.getsignal(signal.SIGINT) is signal.default_int_handler
 if noting:
@@ -47,11 +47,10 @@ try:
     import gymnasium as gym
     import numpy as np
     from tqdm.auto import tqdm  # the notebook widget in Jupyter, a text bar in a shell
-finally:
-    if noting:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-if loading_stopped:
-    sys.exit(130)
+except ImportError as missing:  # a Python without requirements.txt (not .venv's): one line, not a traceback
+    if __name__ != "__main__":
+        raise
+    sys.exit(f"error: {missing}: run the script with the Python that requirements.txt went into (the README's install)")
 
 # ======================================================================================
 # Plumbing, not the algorithm: `compiled`, which Part 1 uses. TensorFlow is loaded by load_tensorflow (Part 2's end):
@@ -1581,6 +1580,10 @@ def load_tensorflow() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     try:
+        if noting:  # the file is loaded: from here Ctrl-C is the KeyboardInterrupt below
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+        if loading_stopped:
+            return 130
         args = build_parser().parse_args(argv)
         if args.command == "play":
             return play_command(args)

@@ -270,6 +270,37 @@ def test_ctrl_c_while_the_script_starts_ends_it_in_silence(tmp_path, delay):
         assert stdout.strip().splitlines()[-1].startswith("continue with: "), stdout
 
 
+SIGINT_WHILE_DEFINING = """
+import dataclasses, os, runpy, signal, sys
+real_dataclass = dataclasses.dataclass
+
+def dataclass(cls=None, **kwargs):  # Ctrl-C as the script defines Config, its modules loaded and its handler back
+    if getattr(cls, "__name__", "") == "Config":
+        os.kill(os.getpid(), signal.SIGINT)
+    return real_dataclass(cls, **kwargs)
+
+dataclasses.dataclass = dataclass
+sys.argv = sys.argv[1:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
+def test_ctrl_c_while_the_script_defines_its_pieces_ends_it_in_silence(tmp_path):
+    """After the modules load and before main runs (a CI run met it at 0.25 s: a traceback from Config's line)."""
+    command = [sys.executable, "-c", SIGINT_WHILE_DEFINING, str(SCRIPT), "train", *TINY]
+    result = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=120, env=headless_env())
+    assert (result.returncode, result.stdout, result.stderr) == (130, "", "")
+    assert not (tmp_path / "models").exists()
+
+
+def test_a_python_without_the_requirements_is_told_so_in_one_line(tmp_path):
+    """`python dqn_cartpole.py` by a Python that lacks requirements.txt (here: no site-packages, -S)."""
+    result = subprocess.run([sys.executable, "-S", str(SCRIPT), "train"], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=60, env=headless_env())  # fmt: skip
+    assert result.returncode == 1 and result.stdout == "" and len(result.stderr.splitlines()) == 1
+    assert result.stderr.startswith("error: No module named ") and "requirements.txt" in result.stderr
+
+
 @pytest.mark.parametrize("cause", [KeyboardInterrupt(), None])
 def test_ctrl_c_while_tensorflow_initialises_a_compiled_module_is_ctrl_c(monkeypatch, cause):
     """pybind11 raises a KeyboardInterrupt in a module's initialisation as ImportError("initialization failed") from
