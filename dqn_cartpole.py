@@ -16,12 +16,45 @@ from __future__ import annotations
 import signal
 import sys
 
-# Ctrl-C while this file loads (its modules, about a second, then its definitions) is noted, not raised (a
-# KeyboardInterrupt raised inside one of importlib's own callbacks would be lost): `main` then ends quietly with 130.
-loading_stopped: list[int] = []
-noting = __name__ == "__main__" and signal.getsignal(signal.SIGINT) is signal.default_int_handler
-if noting:
-    signal.signal(signal.SIGINT, lambda signum, frame: loading_stopped.append(signum))
+
+class Stops:
+    """The one policy for Ctrl-C, SIGTERM and SIGHUP (a closed terminal): each is noted, never raised, from the
+    moment the command starts (or train_and_save, imported) to its end, so that no step, save or last line is cut
+    short; training ends after the step it came in. A signal ignored (nohup) stays ignored. Only play, which saves
+    nothing, asks for a KeyboardInterrupt instead (`raising`)."""
+
+    def __init__(self):
+        self.caught: list[int] = []
+        self.previous: dict | None = None
+        self.raising = False
+
+    def install(self) -> bool:
+        """Take the signals over; False where they are already (then the one who took them gives them back)."""
+        if self.previous is not None:
+            return False
+        self.caught, self.previous = [], {}
+        for number in (getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name)):
+            try:
+                if signal.getsignal(number) is not signal.SIG_IGN:
+                    self.previous[number] = signal.signal(number, self.note)
+            except ValueError:  # not the main thread: signals stay as they are
+                pass
+        return True
+
+    def note(self, signum, frame) -> None:
+        self.caught.append(signum)
+        if self.raising:
+            raise KeyboardInterrupt
+
+    def restore(self) -> None:
+        for number, handler in (self.previous or {}).items():
+            signal.signal(number, handler)
+        self.caught, self.previous = [], None
+
+
+STOPS = Stops()
+if __name__ == "__main__":
+    STOPS.install()
 try:
     import argparse
     import ast
@@ -52,6 +85,41 @@ except ImportError as missing:  # a Python without requirements.txt (not .venv's
         raise
     sys.exit(f"error: {missing}: run the script with the Python that requirements.txt went into (the README's install)")
 
+
+class Sink:
+    """sys.stdout or sys.stderr as the script writes to them, every line and the progress bar: what cannot be
+    written (a pipe whose reader is gone, a terminal that went away, a stream closed at start) is dropped, and the
+    command goes on, saves and exits as it would have with the stream open."""
+
+    def __init__(self, name: str):
+        self.name, self.dead = name, False
+
+    def write(self, text: str) -> int:
+        stream = getattr(sys, self.name)
+        if not self.dead and stream is not None:
+            try:
+                stream.write(text)
+                stream.flush()
+            except (OSError, ValueError):  # EPIPE, EIO, or a closed file
+                self.dead = True
+                with contextlib.suppress(OSError, ValueError, AttributeError):  # nothing left for the exit's flush
+                    os.dup2(os.open(os.devnull, os.O_WRONLY), stream.fileno())
+        return len(text)
+
+    def flush(self) -> None:
+        pass
+
+    def fileno(self) -> int:  # the progress bar's terminal width
+        return getattr(sys, self.name).fileno()
+
+
+OUT, ERR = Sink("stdout"), Sink("stderr")
+
+
+def say(line: str, sink: Sink = OUT) -> None:
+    sink.write(f"{line}\n")
+
+
 # ======================================================================================
 # Plumbing, not the algorithm: `compiled`, which Part 1 uses. TensorFlow is loaded by load_tensorflow (Part 2's end):
 tf = keras = layers = None  # on import, or by the command line once its flags are read (--help needs none of it)
@@ -79,12 +147,12 @@ def compiled(function):
             specs = [tf.TensorSpec([None] * np.ndim(a), np.asarray(a).dtype) for a in arrays]
             concrete = tf.function(function, input_signature=specs, jit_compile=True).get_concrete_function()
         tensors = [tf.constant(a, spec.dtype) for a, spec in zip(arrays, specs)]
-        held = HOLD and HOLD(signal.SIG_BLOCK, STOP_SIGNALS)
+        mask = HOLD and HOLD(signal.SIG_BLOCK, STOP_SIGNALS)
         try:
             return concrete(*tensors)
         finally:
             if HOLD:
-                HOLD(signal.SIG_SETMASK, held)
+                HOLD(signal.SIG_SETMASK, mask)
 
     return call
 
@@ -383,8 +451,23 @@ def train(run: Run, bookkeeping: Bookkeeping | None = None) -> Bookkeeping:
 
 
 # ======================================================================================
-# Part 2: around the algorithm, one place for each thing a user does: the settings; evaluation and the decision
-# after it; a run's folders; the bookkeeping; saving and resuming; the log and plot; play; the command line.
+# Part 2: around the algorithm. A map, following `python dqn_cartpole.py train --resume models/CartPole-v1_1`:
+#   main -> train_command -> plan_run: where the run goes, decided once (the run's lock taken, run.json and the
+#     checkpoint read, each once) and passed on as a Plan; config_from_args: the settings (the checkpoint's, then
+#     the flags); TensorFlow loads; train_and_save: check_train refuses what cannot work, open_run makes (a fork)
+#     or reclaims (in place) the run's folders, RunLog keeps its log, run_to_its_end builds the run (new_run,
+#     resume_run) and trains it with Part 1's train, which hands RunLog each step's finished episodes: CSV rows,
+#     screens and checks (judge decides), best.keras and checkpoints; at the end the last save, then last_lines.
+#   Every line printed goes through OUT or ERR (Sink), every stop signal through STOPS, every file through
+#   atomic_write, whose only failure is a SaveError.
+# The words the comments use:
+#   run: one training's two folders, MODELS/NAME_N and PLOTS/NAME_N; run.json (in the first) says where the second
+#     is and names the run's latest checkpoint, where it left off; .owner (in the second) names the first.
+#   at home: a run folder whose run.json names that very folder (not a copy, not moved).
+#   in place: a resume that goes on in its own run's folders, from its latest, at home; anything else is a fork,
+#     a new run from that checkpoint, which only reads its source (and so never moves its latest back).
+#   screen: eval_episodes greedy episodes every eval_every env steps; check: confirm_episodes more, on other seeds,
+#     after a screen at the threshold; solved: a passed check; standing: what the evaluations decided so far.
 # ---- Settings of a run, and the article's preset --------------------------------------
 @dataclasses.dataclass
 class Settings(Config):
@@ -578,14 +661,18 @@ def judge(
 # ---- A run's folders --------------------------------------------------------------------
 # Each run has a folder in models/ and one of the same name in plots/, numbered as the SB3 zoo numbers its runs:
 # CartPole-v1_1, CartPole-v1_2, ... (`--name` sets the part before the number). models/RUN holds the checkpoints,
-# best.keras and run.json, the one file that says where the run's plots folder is and which checkpoint is its
-# latest; plots/RUN holds the CSV, the plot and TensorBoard's events. One command at a time holds a run (a lock
-# that the operating system frees when that command ends, however it ends), and a folder is a run's own only
-# where its run.json names it: a copied or moved folder resumes as a new run, and nothing is ever overwritten.
+# best.keras and run.json (where the run's plots folder is, which checkpoint is its latest); plots/RUN holds the CSV,
+# the plot, TensorBoard's events and .owner (the models folder it belongs to). Where no folders are given, a fork
+# goes beside its source run (the roots that hold that run, however its path was typed), a new run in ./models and
+# ./plots. A run's folders are never made inside another run's.
+OWNER = ".owner"
+
+
 @dataclasses.dataclass
 class RunPaths:
     models_dir: Path
     plots_dir: Path
+    info: dict = dataclasses.field(default_factory=dict)  # run.json, as this command last read or wrote it
     name = property(lambda self: self.models_dir.name)
     best = property(lambda self: self.models_dir / "best.keras")
     log = property(lambda self: self.plots_dir / "training_log.csv")
@@ -597,256 +684,323 @@ class RunPaths:
         return next(p for p in map(self.models_dir.joinpath, names) if not (p.exists() or state_path(p).exists()))
 
     def write_run_file(self, **fields) -> None:
-        info = json.dumps(read_run_file(self.models_dir) | fields, indent=1)
-        atomic_write(self.models_dir / "run.json", lambda tmp: Path(tmp).write_text(info + "\n"))
+        self.info = self.info | fields
+        text = json.dumps(self.info, indent=1) + "\n"
+        atomic_write(self.models_dir / "run.json", lambda tmp: Path(tmp).write_text(text))
 
 
 def read_run_file(folder: Path) -> dict:
-    """A run folder's run.json, or {} where there is none (or none readable)."""
-    with contextlib.suppress(OSError, ValueError):
-        info = json.loads((folder / "run.json").read_text())
-        return info if isinstance(info, dict) else {}
-    return {}
-
-
-def lock(folder: Path, must: bool = True):
-    """Claim a run's folder for this command, or refuse while another holds it. Returns the open lock file, or
-    None where the folder cannot be written and `must` is False (read-only media: nothing can change it)."""
+    """A run folder's run.json; {} where there is none. One that is not a run's is refused in one line."""
+    path = Path(folder) / "run.json"
+    if not path.exists():
+        return {}
     try:
-        handle = open(folder / ".lock", "a")  # held open by the run; closed by train_and_save
-    except OSError as error:
-        if not must:
-            return None
-        raise ValueError(f"cannot write to {folder} ({error.strerror}).") from None
+        info = json.loads(path.read_text())
+        fields = [info.get(key) for key in ("folder", "plots", "latest", "prefix")]
+        if all(value is None or isinstance(value, str) for value in fields):
+            return info
+    except (OSError, ValueError, AttributeError):
+        pass
+    raise ValueError(f"{path} is damaged: resume from one of the run's checkpoints (a .keras file) instead.")
+
+
+def owner(plots: Path) -> str | None:
+    """The models folder a plots folder belongs to, as its .owner file says (None: it has none)."""
+    with contextlib.suppress(OSError, UnicodeDecodeError):
+        return (plots / OWNER).read_text().strip()
+    return None
+
+
+def inside_a_run(path: Path) -> Path | None:
+    """The run folder (one holding run.json or .owner) that `path` is, or lies in."""
+    real = Path(path).resolve()
+    return next((p for p in (real, *real.parents) if (p / "run.json").exists() or (p / OWNER).exists()), None)
+
+
+def lock(folder: Path):
+    """Claim a run's folder for this command (the operating system frees it when the command ends, however it
+    ends): the open lock file; None where the folder cannot be written. Refused while another command holds it."""
+    try:
+        run_lock = open(folder / ".lock", "a")
+    except OSError:
+        return None
     try:
         if os.name == "nt":
             import msvcrt
 
-            msvcrt.locking(handle.fileno(), msvcrt.LK_NBLCK, 1)
+            msvcrt.locking(run_lock.fileno(), msvcrt.LK_NBLCK, 1)
         else:
             import fcntl
 
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        return handle
+            fcntl.flock(run_lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return run_lock
     except OSError:
-        handle.close()
+        run_lock.close()
         raise ValueError(
             f"{folder} is in use by another command that trains it now: wait for it to end, or resume "
             "into a new run with --name NAME."
         ) from None
 
 
-OWNER = ".owner"  # in a run's plots folder: the models folder of the run it belongs to
-
-
 def check_root(root: Path) -> None:
-    """Refuse, before any folder is made, a root that is a broken link, a file, or lies inside one."""
+    """Refuse, before any folder is made, a root that is a broken link, a file, lies inside one, or in a run."""
     above = (root.absolute(), *root.absolute().parents)
     broken = next((p for p in above if p.is_symlink() and not p.exists()), None)
-    if broken:
-        raise ValueError(
-            f"cannot make the run's folders in {root}: {broken} is a link to {os.readlink(broken)}, "
-            "which is not there (a disk not mounted?)."
-        )
     found = next(folder for folder in above if folder.exists())
-    if not found.is_dir():
-        raise ValueError(f"cannot make the run's folders in {root}: {found} is a file, not a folder.")
+    run = inside_a_run(found)
+    for wrong, why in [
+        (broken, f"{broken} is a link to {broken and os.readlink(broken)}, which is not there (a disk not mounted?)"),
+        (not found.is_dir(), f"{found} is a file, not a folder"),
+        (run, f"it lies inside the run folder {run}, which holds only what its run writes"),
+    ]:
+        if wrong:
+            raise ValueError(f"cannot make the run's folders in {root}: {why}.")
 
 
-def make_run_folders(roots: list[Path], prefix: str, made: list[Path]) -> RunPaths:
-    """Make PREFIX_N in both roots for the first N above those taken that no run has: one mkdir each, which fails
-    where the folder exists, so that no other run's files are ever written over. `made` lists what it made."""
-    pattern = re.compile(re.escape(prefix) + r"_(\d+)")
-    taken = [int(m[1]) for root in roots if root.is_dir() for p in root.iterdir() if (m := pattern.fullmatch(p.name))]
-    for number in itertools.count(max(taken, default=0) + 1):  # a run started beside this one took N: N + 1
-        paths = RunPaths(roots[0] / f"{prefix}_{number}", roots[1] / f"{prefix}_{number}")
-        try:
-            paths.models_dir.mkdir(parents=True)
-            made.append(paths.models_dir)
-            if not (paths.plots_dir.is_dir() and paths.plots_dir.samefile(paths.models_dir)):  # two roots, one
-                paths.plots_dir.mkdir(parents=True)
-                made.append(paths.plots_dir)
-            return paths
-        except FileExistsError as error:  # N is taken, unless what is in the way is no folder (a broken link)
-            if not Path(error.filename).is_dir():
-                raise ValueError(f"{error.filename} is in the way and is not a folder") from None
-        while made:  # N's plots folder is another run's: the models folder made for it goes
-            made.pop().rmdir()
+def taken_numbers(roots: tuple[Path, Path], prefix: str) -> set[int]:
+    """The N of every PREFIX_N that a folder in either root, or a plots folder's .owner, already names."""
+    pattern, names = re.compile(re.escape(prefix) + r"_(\d+)"), []
+    for root in filter(Path.is_dir, roots):
+        for folder in root.iterdir():
+            names += [folder.name, Path(owner(folder) or "").name]
+    return {int(m[1]) for name in names if (m := pattern.fullmatch(name))}
 
 
-def new_run_paths(models_root, plots_root, prefix: str, settings: Settings, resumed_from=None):
-    """Claim the next free PREFIX_N in both roots, a run of its own whatever else is there: its paths and its lock."""
-    roots = [Path(models_root), Path(plots_root)]
+def make_run_folders(roots: tuple[Path, Path], prefix: str, info: dict) -> RunPaths:
+    """Make PREFIX_N in both roots for the first N above those taken: one mkdir each, which fails where the folder
+    exists, so that no other run's files are ever written over. Then its run.json and .owner; refused in one line."""
     for root in roots:
         check_root(root)
-    made, handle = [], None  # what this command made: removed again if it cannot finish
-    try:
-        paths = make_run_folders(roots, prefix, made)
-        handle = lock(paths.models_dir)
-        paths.write_run_file(
-            folder=str(paths.models_dir.resolve()),
-            plots=str(paths.plots_dir.resolve()),
-            prefix=prefix,
-            latest=None,
-            resumed_from=resumed_from and str(resumed_from),
-            settings=dataclasses.asdict(settings),
-        )
-        (paths.plots_dir / OWNER).write_text(str(paths.models_dir.resolve()))
-        return paths, handle
-    except (OSError, ValueError) as error:  # a root that cannot be written
-        if handle is not None:
-            handle.close()
+    for number in itertools.count(max(taken_numbers(roots, prefix), default=0) + 1):
+        paths = RunPaths(roots[0] / f"{prefix}_{number}", roots[1] / f"{prefix}_{number}")
+        made = []
+        try:
+            for folder in dict.fromkeys(p.resolve() for p in (paths.models_dir, paths.plots_dir)):  # one root twice
+                folder.mkdir(parents=True)
+                made.append(folder)
+        except FileExistsError:  # a run started beside this one took N: N + 1
+            remove_folders(made)
+            continue
+        except OSError as error:
+            remove_folders(made)
+            raise ValueError(
+                f"cannot make the run's folders in {roots[0]} and {roots[1]} ({error.strerror})."
+            ) from None
+        place = {"folder": str(paths.models_dir.resolve()), "plots": str(paths.plots_dir.resolve())}
+        try:
+            paths.write_run_file(**place, prefix=prefix, latest=None, **info)
+            (paths.plots_dir / OWNER).write_text(place["folder"])
+        except OSError as error:
+            remove_folders(made)
+            raise ValueError(f"cannot make the run's folders in {roots[0]} ({error.strerror}).") from None
+        return paths
+
+
+OWN_FILES = re.compile(
+    r"run\.json|\.owner|\.lock|training_log\.csv|rewards\.png|events\.out\.tfevents\..*|\..*\.tmp\..*"
+)
+
+
+def remove_folders(folders) -> None:
+    """Remove a new run's folders where they hold only its bookkeeping: no checkpoint, no best.keras."""
+    for folder in dict.fromkeys(Path(f).resolve() for f in folders):
         with contextlib.suppress(OSError):
-            for folder in reversed(made):
-                for leftover in folder.iterdir():  # the files this command wrote into it
+            files = list(folder.iterdir())
+            if all(OWN_FILES.fullmatch(p.name) and p.is_file() for p in files):
+                for leftover in files:
                     leftover.unlink()
                 folder.rmdir()
-        why = error.strerror if isinstance(error, OSError) else error
-        raise ValueError(f"cannot make the run's folders in {models_root} and {plots_root} ({why}).") from None
 
 
-def hold_run(path: Path, asked) -> object | None:
-    """The lock of the run a resume names, taken before its latest checkpoint is read (so that it is the latest),
-    where the resume would go on in place; None where it cannot (not at home, a new run asked, read-only, or a
-    checkpoint that is not the latest: the latest never moves back to it, so that resume forks and reads only)."""
-    folder = path if path.is_dir() else path.parent
+# ---- What a train command starts from and where it goes: decided once, before TensorFlow loads ----
+@dataclasses.dataclass
+class Plan:
+    """A train command's run: a new one in `roots`, or a resume of `checkpoint`, in place (`paths` and `run_lock`
+    set: its own run's folders, held) or as a fork, a new run (`note` says why)."""
+
+    roots: tuple[Path, Path]
+    prefix: str | None  # of the run's name, PREFIX_N (None: the env id)
+    checkpoint: Checkpoint | None = None
+    paths: RunPaths | None = None
+    run_lock: object | None = None
+    note: str | None = None
+
+
+def plan_run(resume, models_dir=None, plots_dir=None, name: str | None = None) -> Plan:
+    """Decide where a train command's run goes. A resume reads its run.json once (its lock taken first, so that
+    the latest stays the latest) and its checkpoint once; it goes on in place where it names a run's latest at
+    home (run.json names its folder), writable, with its plots folder its own and no other folders asked."""
+    if name is not None and not re.fullmatch(r"[^\W_][\w.-]{0,79}", name):  # letters and digits of any script
+        raise ValueError(f"--name {name!r} must be 1-80 letters, digits, '.', '_' or '-', the first a letter or digit.")
+    given = (Path(models_dir or "models"), Path(plots_dir or "plots"))
+    if resume is None:
+        return Plan(given, name)
+    path = Path(resume)
+    folder = (path if path.is_dir() else path.parent).resolve()
+    try:  # a folder with no run.json is no run: nothing to lock, nothing written into it
+        run_lock, busy = (lock(folder) if (folder / "run.json").exists() else None), None
+    except ValueError as error:  # another command trains the run: a fork from an older checkpoint only reads it
+        run_lock, busy = None, error
+    plan = resume_plan(path, folder, run_lock, busy, (models_dir, plots_dir, name), given)
+    if run_lock is not None and plan.run_lock is None:
+        run_lock.close()
+    return plan
+
+
+def resume_plan(path: Path, folder: Path, run_lock, busy, asked, given) -> Plan:
     info = read_run_file(folder)
-    home = info.get("folder") == str(folder.resolve())
-    latest = path.is_dir() or find_checkpoint(path, to_resume=True).name == info.get("latest")
-    return lock(folder, must=False) if home and latest and not asked else None
-
-
-def resume_paths(checkpoint: Path, settings: Settings, models_root, plots_root, name: str | None, handle=None):
-    """Where a resume writes, its lock, the line that says which, and whether it goes on in place: the checkpoint's
-    own run where it is the latest checkpoint of a run at home (its run.json names this folder) and no other folder
-    was asked; else a new run, beside the source if that is at home. `handle`: the run's lock, if already taken."""
-    folder, info = checkpoint.parent, read_run_file(checkpoint.parent)
-    home, asked = info.get("folder") == str(folder.resolve()), name or models_root or plots_root
-    if handle is None:  # one command at a time: refused while another trains it
-        handle = hold_run(checkpoint, asked)
-    info = read_run_file(folder) if handle else info  # as the last command on the run left it
-    plots = Path(shorter(info["plots"])) if home else None
-    owner = plots and (plots / OWNER).is_file() and (plots / OWNER).read_text()
-    restored = plots and plots.is_dir() and not (plots / OWNER).exists()  # copied back without its dotfiles
+    checkpoint = find_checkpoint(path, info)
+    home = info.get("folder") == str(folder)
+    plots = Path(info["plots"]) if home and info.get("plots") else None
     reasons = [  # for a new run: the first that applies
         (not info, f"{folder} holds no run.json"),
         (not home, f"{folder} was copied or moved from {info.get('folder')}"),
+        (plots is None, f"{folder / 'run.json'} names no plots folder"),
         (checkpoint.name != info.get("latest"), f"{checkpoint.name} is not where {folder.name} left off"),
-        (asked, "as asked (--name, --models-dir or --plots-dir)"),
-        (handle is None, f"{folder} cannot be written"),
+        (any(asked), "as asked (--name, --models-dir or --plots-dir)"),
+        (run_lock is None and busy is None, f"{folder} cannot be written"),
         (
-            restored,
-            f"{plots} has no {OWNER} file (to resume in place, write {folder.resolve()} into {plots}{os.sep}{OWNER})",
+            plots and plots.is_dir() and owner(plots) is None,
+            f"{plots} has no {OWNER} file (to resume in place, write {folder} into {plots}{os.sep}{OWNER})",
         ),
-        (plots and plots.is_dir() and owner != str(folder.resolve()), f"{plots} holds another run's files"),
+        (plots and plots.is_dir() and owner(plots) not in (None, str(folder)), f"{plots} holds another run's files"),
     ]
     why = next((why for applies, why in reasons if applies), None)
+    if why is None and busy:  # in place, but another command holds the run
+        raise busy
+    checkpoint = Checkpoint.read(checkpoint)  # read once, and only where the run's latest cannot move meanwhile
     if why is None:
-        note = f"resuming {folder.name} at {checkpoint.name}"
-        return RunPaths(folder, reclaim_plots(plots, folder, handle)), handle, note, True
-    if handle is not None:
-        handle.close()
-    models_root = models_root or (folder.parent if home else "models")
-    plots_root = plots_root or (plots.parent if home else "plots")
-    paths, handle = new_run_paths(
-        models_root, plots_root, name or info.get("prefix") or settings.env_id, settings, checkpoint
+        paths = RunPaths(Path(shorter(folder)), Path(shorter(plots)), info)
+        return Plan((folder.parent, plots.parent), info["prefix"], checkpoint, paths, run_lock)
+    models_dir, plots_dir, name = asked
+    recorded = Path(info.get("plots") or "").parent if info.get("plots") else None
+    beside = (folder.parent, recorded if recorded and recorded.is_dir() else folder.parent.parent / "plots")
+    roots = (Path(models_dir) if models_dir else beside[0], Path(plots_dir) if plots_dir else beside[1])
+    roots = tuple(Path(shorter(root)) for root in roots) if info else given
+    prefix = name or info.get("prefix") or checkpoint.settings.env_id
+    return Plan(roots, prefix, checkpoint, note=why)
+
+
+def find_checkpoint(path: Path, info: dict | None = None, to_resume: bool = True) -> Path:
+    """A checkpoint, or a run's folder: its latest checkpoint (run.json, `info`, names it) to resume, its best.keras
+    to play."""
+    path = Path(path)
+    if path.name.endswith(".state.npz"):  # the state of NAME.keras: that checkpoint
+        return path.with_name(path.name.removesuffix(".state.npz") + ".keras")
+    if path.is_file() and path.suffix != ".keras":
+        raise ValueError(f"{path} is not a checkpoint: give a .keras file, or a run's folder.")
+    if not path.is_dir():
+        return path
+    if not to_resume:
+        if not (path / "best.keras").is_file():
+            raise ValueError(f"{path} is a folder with no best.keras in it: give a .keras file to play.")
+        return path / "best.keras"
+    latest = (read_run_file(path) if info is None else info).get("latest")
+    if not latest:
+        raise ValueError(
+            f"{path} is not a run's folder with a checkpoint (its run.json names none): give a .keras file."
+        )
+    return path / latest
+
+
+def open_run(plan: Plan, settings: Settings) -> tuple[RunPaths, object, LogState]:
+    """The run's folders, held, and the log state it carries on from: a resume's own, or a new run's."""
+    if plan.paths is not None:
+        reclaim_plots(plan.paths)
+        return plan.paths, plan.run_lock, LogState.of(plan.checkpoint.record["log"])
+    source = plan.checkpoint and str(plan.checkpoint.path.resolve())
+    paths = make_run_folders(
+        plan.roots, plan.prefix or settings.env_id, {"resumed_from": source, "settings": dataclasses.asdict(settings)}
     )
-    note = f"note: {why}, so this resume is a new run, {paths.models_dir} ({folder} stays as it is)"
-    return paths, handle, note, False
+    run_lock = lock(paths.models_dir)
+    if plan.checkpoint is None:
+        return paths, run_lock, LogState(next_eval=settings.eval_every)
+    saved = LogState.of(plan.checkpoint.record["log"])
+    fresh = Standing(screened_at=saved.standing.screened_at, solved_at=saved.standing.solved_at)
+    return paths, run_lock, dataclasses.replace(saved, checkpoints=[], standing=fresh)  # a new best.keras, checkpoints
 
 
-def reclaim_plots(plots: Path, folder: Path, handle) -> Path:
-    """A run's plots folder as the resume in place needs it: there, its own, and rid of a killed save's leftovers."""
+def reclaim_plots(paths: RunPaths) -> None:
+    """A run's plots folder as a resume in place needs it: there, its own, and rid of a killed save's leftovers."""
     try:
-        plots.mkdir(parents=True, exist_ok=True)  # made again where it was deleted
-        (plots / OWNER).write_text(str(folder.resolve()))
-        for stale in [*folder.glob(".*.tmp.*"), *plots.glob(".*.tmp.*")]:  # of a command killed mid-save
+        paths.plots_dir.mkdir(parents=True, exist_ok=True)  # made again where it was deleted
+        (paths.plots_dir / OWNER).write_text(str(paths.models_dir.resolve()))
+        for stale in [*paths.models_dir.glob(".*.tmp.*"), *paths.plots_dir.glob(".*.tmp.*")]:  # of a killed save
             stale.unlink()
-        return plots
     except OSError as error:
-        handle.close()
-        raise ValueError(f"cannot make the run's plots folder {plots} ({error.strerror}).") from None
+        raise ValueError(f"cannot make the run's plots folder {paths.plots_dir} ({error.strerror}).") from None
 
 
-# ---- The bookkeeping: CSV rows, evaluations, best.keras and checkpoints, progress bar, TensorBoard, Ctrl-C ----
-LOG_FIELDS = [
-    "episode",
-    "env_steps",
-    "return",
-    "length",
-    "epsilon",
-    "loss",
-    "mean_q",
-    "eval_return",
-    "check_return",
-    "wall_seconds",
-]
+# ---- The bookkeeping: CSV rows, evaluations, best.keras and checkpoints, progress bar, TensorBoard ----
+LOG_FIELDS = "episode env_steps return length epsilon loss mean_q eval_return check_return wall_seconds".split()
+
+
+@dataclasses.dataclass
+class LogState:
+    """What a run's log carries from one command to the next: every checkpoint saves it (as JSON)."""
+
+    rows: list[dict] = dataclasses.field(default_factory=list)  # one per episode, and per evaluation after the last
+    checkpoints: list[int] = dataclasses.field(default_factory=list)  # the episodes with a checkpoint, for the plot
+    standing: Standing = Standing()
+    next_eval: int = 0  # the env step of the next screen
+    last_eval_step: int | None = None
+    wall_seconds: float = 0.0
+    env_steps: int = 0
+
+    @classmethod
+    def of(cls, saved: dict) -> LogState:
+        return cls(**saved | {"standing": Standing(**saved["standing"])})
 
 
 class RunLog(Bookkeeping):
     """Part 2's bookkeeping: what happens each time the training loop hands over finished episodes."""
 
-    def __init__(self, config: Settings, paths: RunPaths, progress=True, tensorboard=False, saved: dict | None = None):
+    def __init__(self, config: Settings, paths: RunPaths, progress=True, tensorboard=False, saved: LogState = None):
         super().__init__()
         self.config, self.paths, self.tensorboard = config, paths, tensorboard
         self.threshold = gym.spec(config.env_id).reward_threshold  # 475 for CartPole-v1
-        saved = saved or {
-            "rows": [],
-            "checkpoints": [],
-            "standing": {},
-            "next_eval": config.eval_every,
-            "last_eval_step": None,
-            "wall_seconds": 0.0,
-            "env_steps": 0,
-        }
-        self.rows: list[dict] = saved["rows"]  # one per episode, and one per evaluation after the last episode
+        saved = saved or LogState(next_eval=config.eval_every)
+        self.rows, self.checkpoints, self.standing = saved.rows, saved.checkpoints, saved.standing
         self.returns = [row["return"] for row in self.rows if row["episode"] != ""]
-        self.checkpoints: list[int] = saved["checkpoints"]  # the episodes with a checkpoint, for the plot
-        self.standing = Standing(**saved["standing"])
-        self.next_eval, self.last_eval_step = saved["next_eval"], saved["last_eval_step"]
-        self.started = time.perf_counter() - saved["wall_seconds"]
+        self.next_eval, self.last_eval_step = saved.next_eval, saved.last_eval_step
+        self.started = time.perf_counter() - saved.wall_seconds
         self.best_due = False  # best.keras is saved once the step's bookkeeping is done
+        self.solved_stop = False  # a passed check ends training (early_stop)
         self.signal: int | None = None  # the signal that stopped training, if any
-        self.save_error: OSError | None = None  # a save that failed (a full disk): training stopped there
-        self.last_checkpoint: Path | None = None
+        self.save_error: SaveError | None = None  # a save that failed (a full disk): training stopped there
+        self.saved_own = False  # this run has a latest checkpoint of its own folder
         self.envs = {}  # the screen's and the check's, made on first use
-        self.bar = tqdm(
-            total=last_step(config), initial=saved["env_steps"], disable=not progress, unit="step", dynamic_ncols=True
-        )
+        bar = {"unit": "step", "dynamic_ncols": True, "file": ERR, "disable": not progress}
+        self.bar = tqdm(total=last_step(config), initial=saved.env_steps, **bar)
         self.writer = tf.summary.create_file_writer(str(paths.plots_dir)) if tensorboard else None
 
     best_episode = property(lambda self: self.standing.best_episode)
     solved_step = property(lambda self: self.standing.solved_at)
     seconds = property(lambda self: time.perf_counter() - self.started)  # of this run, its resumes included
+    stop = property(lambda self: self.solved_stop or bool(STOPS.caught))  # read by train after each step
 
-    def state(self, run: Run) -> dict:
-        """What resuming needs to carry the log on (JSON)."""
-        return {
-            "rows": self.rows,
-            "checkpoints": self.checkpoints,
-            "standing": dataclasses.asdict(self.standing),
-            "next_eval": self.next_eval,
-            "last_eval_step": self.last_eval_step,
-            "wall_seconds": self.seconds,
-            "env_steps": run.env_steps,
-        }
+    @property
+    def last_checkpoint(self) -> Path | None:
+        """The run's latest checkpoint, as its run.json names it."""
+        latest = self.paths.info.get("latest")
+        return latest and self.paths.models_dir / latest
+
+    def state(self, run: Run) -> LogState:
+        return LogState(
+            self.rows, self.checkpoints, self.standing, self.next_eval, self.last_eval_step, self.seconds, run.env_steps
+        )
 
     def say(self, line: str) -> None:
-        echo(line, self.bar.write)
+        self.bar.clear()
+        say(line)
+        self.bar.refresh()
 
     def episodes_finished(self, run: Run, returns: np.ndarray, lengths: np.ndarray, epsilon: float) -> None:
         first, seconds = run.episodes - len(returns) + 1, self.seconds
         super().episodes_finished(run, returns, lengths, epsilon)  # the returns, as Part 1 keeps them
         for episode, episode_return, length in zip(range(first, run.episodes + 1), returns, lengths):
-            self.rows.append(
-                self.row(
-                    run,
-                    episode=episode,
-                    **{"return": float(episode_return)},
-                    length=int(length),
-                    epsilon=round(epsilon, 4),
-                )
-            )
+            fields = {"episode": episode, "return": float(episode_return), "length": int(length)}
+            self.rows.append(self.row(run, **fields, epsilon=round(epsilon, 4)))
         # One point per name and env step: the episodes that ended at it, the last update before it.
         self.scalars(
             run.env_steps,
@@ -907,7 +1061,7 @@ class RunLog(Bookkeeping):
         if check is not None and self.standing.solved_at is None and not verdict.solved:
             self.say(f"check over {of}: mean return {check:.1f}, training on")
         self.standing, self.best_due = verdict.standing, self.best_due or verdict.best
-        self.stop = self.stop or verdict.stop
+        self.solved_stop = self.solved_stop or verdict.stop
         if verdict.solved:
             self.say(
                 f"solved: check over {of}: mean return {check:.1f} >= {self.threshold:g} {where}, "
@@ -915,7 +1069,7 @@ class RunLog(Bookkeeping):
             )
             self.say(
                 "stopping"
-                if self.stop
+                if verdict.stop
                 else f"training on with learning rate {config.solved_learning_rate:g}, "
                 f"target tau {config.solved_target_tau:g}"
             )
@@ -928,14 +1082,18 @@ class RunLog(Bookkeeping):
         run.agent.optimizer.learning_rate.assign(self.config.solved_learning_rate)
         run.agent.tau.assign(self.config.solved_target_tau)
 
-    def save(self, run: Run) -> None:
-        """A checkpoint of the run as it is, named in run.json as the latest, and the CSV as it is."""
+    def save(self, run: Run, plot: bool = False) -> None:
+        """A checkpoint of the run as it is, the CSV (and the plot), then run.json naming it as the latest: a save
+        cut short (a full disk) leaves the latest where it was, so that a resume repeats what it lost."""
         path = self.paths.checkpoint(run.episodes)
         self.checkpoints += [run.episodes] if run.episodes not in self.checkpoints else []
         save_checkpoint(path, run, self.state(run), self.tensorboard)
-        self.paths.write_run_file(latest=path.name)
-        self.last_checkpoint = path
         write_log(self.paths.log, self.rows)
+        if plot:
+            figure = plot_rewards(self.rows, self.threshold, self.checkpoints, self.best_episode)
+            atomic_write(self.paths.plot, figure.savefig)
+        self.paths.write_run_file(latest=path.name)
+        self.saved_own = True
 
     def save_best_if_due(self, run: Run) -> None:
         if self.best_due:
@@ -954,9 +1112,7 @@ class RunLog(Bookkeeping):
         if self.signal is None and self.last_eval_step != run.env_steps:
             self.evaluate(run)  # every run that ends on its budget ends with an evaluation of its last network
         self.save_best_if_due(run)
-        self.save(run)
-        figure = plot_rewards(self.rows, self.threshold, self.checkpoints, self.best_episode)
-        atomic_write(self.paths.plot, figure.savefig)
+        self.save(run, plot=True)
         if self.signal is None:  # the run reached its end: the bar ends full
             self.bar.update(run.env_steps - self.bar.n)
             self.bar.total = self.bar.n
@@ -975,87 +1131,68 @@ def last_step(config: Settings) -> int:
 
 
 def train_and_save(
-    config, models_dir=None, plots_dir=None, resume=None, progress=True, tensorboard=None, name=None, held=None
+    config, models_dir=None, plots_dir=None, resume=None, progress=True, tensorboard=None, name=None, plan=None
 ) -> RunLog:
     """Train with Part 2's bookkeeping (config: Settings), into a run of its own: checkpoints, best.keras, the CSV
     log, the plot.
 
     A new run goes to MODELS_DIR/NAME_N and PLOTS_DIR/NAME_N (models, plots, the env id by default). A resume
-    goes on in its own run's folders from that run's latest checkpoint; from any other, it is a new run. All is
-    checked before any folder is made. A save that fails (a full disk) stops training: see log.save_error.
-    `resume`: a Checkpoint, or a path to read one from; `held`: its run's lock, where the caller took it."""
-    checkpoint, tensorboard = check_train(config, resume, name, tensorboard)
-    caught, log, handle = [], None, None  # from here on, Ctrl-C, SIGTERM or SIGHUP ends training after its step
-
-    def stop_after_this_step(signum, frame):  # and the saves complete, even where it came while folders were made
-        caught.append(signum)
-        if log is not None:
-            log.stop = True
-
-    nohup = hasattr(signal, "SIGHUP") and signal.getsignal(signal.SIGHUP) == signal.SIG_IGN  # stays ignored, as asked
-    previous = {s: signal.signal(s, stop_after_this_step) for s in STOP_SIGNALS if not (nohup and s == signal.SIGHUP)}
+    (`resume`: a checkpoint or a run's folder) goes on in its own run's folders from that run's latest checkpoint;
+    from any other, it is a new run. All is checked before any folder is made. A save that fails (a full disk)
+    stops training: see log.save_error. `plan`: where the command line decided the run goes (plan_run)."""
+    if plan is None:  # imported: the command line checks its settings before TensorFlow loads, and plans the run
+        check_settings(config)
+        plan = plan_run(resume, models_dir, plots_dir, name)
+    installed = STOPS.install()  # imported (the notebook): Ctrl-C ends training after its step, saved, here too
+    paths, run_lock, log = None, plan.run_lock, None
     try:
-        paths, handle, note, saved = claim_run(config, checkpoint, models_dir, plots_dir, name, held)
+        tensorboard = check_train(config, plan.checkpoint, tensorboard)
+        paths, run_lock, saved = open_run(plan, config)
         log = RunLog(config, paths, progress, tensorboard, saved)
-        log.last_checkpoint, log.stop = checkpoint and checkpoint.path, bool(caught)  # until it saves its own
-        if note:
-            log.say(note)
-        run_to_its_end(config, checkpoint, log, caught)
-    except OSError as error:  # a full disk, a folder made read-only or replaced by a file
+        if plan.paths is not None:
+            log.say(f"resuming {paths.name} at {plan.checkpoint.path.name}")
+        if plan.note:
+            log.say(
+                f"note: {plan.note}, so this resume is a new run, {shorter(paths.models_dir)} (its source stays "
+                "as it is)"
+            )
+        run_to_its_end(config, plan.checkpoint, log)
+    except SaveError as error:  # a full disk, a folder made read-only or replaced by a file
         if log is None:
-            raise
+            raise ValueError(f"cannot write {error.filename} ({error.strerror}).") from None
         log.save_error = error
     finally:
-        for s, old in previous.items():
-            signal.signal(s, old)
-        for lock_file in (handle, held):  # held: closed here too where a new run took its place
-            if lock_file is not None:
-                lock_file.close()
         if log is not None:
             log.close()
+        if paths is not None and (log is None or not log.saved_own) and plan.paths is None:
+            remove_folders([paths.models_dir, paths.plots_dir])  # a new run that saved nothing leaves nothing
+        if run_lock is not None:
+            run_lock.close()
+        if installed:
+            STOPS.restore()
     return log
 
 
-def check_train(config: Settings, resume, name: str | None, tensorboard) -> tuple[Checkpoint | None, bool]:
-    """Refuse, before any folder is made, what this run cannot do; the checkpoint it resumes, read once."""
-    check_settings(config)
-    if name is not None and not re.fullmatch(r"[^\W_][\w.-]{0,79}", name):  # letters and digits of any script
-        raise ValueError(f"--name {name!r} must be 1-80 letters, digits, '.', '_' or '-', the first a letter or digit.")
-    checkpoint = resume if isinstance(resume, Checkpoint) or resume is None else Checkpoint.read(resume)
+def check_train(config: Settings, checkpoint: Checkpoint | None, tensorboard) -> bool:
+    """Refuse, before any folder is made, what this resume cannot do; whether the run writes TensorBoard's events."""
     if checkpoint is not None:
         checkpoint.load_weights()  # a damaged model, or one from another moment than its state, is refused here
         check_resume(config, checkpoint)
         tensorboard = checkpoint.record["tensorboard"] if tensorboard is None else tensorboard
     if tensorboard and importlib.util.find_spec("tensorboard") is None:
         raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard.")
-    return checkpoint, bool(tensorboard)
+    return bool(tensorboard)
 
 
-def claim_run(config: Settings, checkpoint: Checkpoint | None, models_dir, plots_dir, name, held):
-    """A run's folders and lock, the line that says where it goes, and the log state it carries on from."""
-    if checkpoint is None:
-        paths, handle = new_run_paths(models_dir or "models", plots_dir or "plots", name or config.env_id, config)
-        return paths, handle, None, None
-    paths, handle, note, in_place = resume_paths(checkpoint.path, config, models_dir, plots_dir, name, held)
-    saved = checkpoint.record["log"]
-    if not in_place:  # a new run: its best.keras and its checkpoints start afresh
-        standing = saved["standing"]
-        fresh = Standing(screened_at=standing["screened_at"], solved_at=standing["solved_at"])
-        saved = saved | {"checkpoints": [], "standing": dataclasses.asdict(fresh)}
-    return paths, handle, note, saved
-
-
-def run_to_its_end(config: Settings, checkpoint: Checkpoint | None, log: RunLog, caught: list[int]) -> None:
+def run_to_its_end(config: Settings, checkpoint: Checkpoint | None, log: RunLog) -> None:
     """Train until the budget, the early stop or a signal, then save whatever comes: the checkpoint, CSV, plot."""
     run = new_run(config)
     if checkpoint is not None:
         resume_run(run, log, checkpoint)
     train(run, log)
-    for s in STOP_SIGNALS:
-        signal.signal(s, signal.SIG_IGN)  # the saves that follow finish, whatever comes
     ended = run.env_steps >= config.total_steps or run.episodes >= config.episodes
-    if caught and not (ended or config.early_stop and log.solved_step):  # one after the last step changes nothing
-        log.signal = caught[0]
+    if STOPS.caught and not (ended or log.solved_stop):  # one after the last step changes nothing
+        log.signal = STOPS.caught[0]
     log.finish(run)
     run.envs.close()
 
@@ -1089,6 +1226,10 @@ def check_resume(config: Settings, checkpoint: Checkpoint) -> None:
 # Every file is written to a temporary name in its folder and then renamed over the target, so an interrupted
 # save never leaves a half-written file. A checkpoint is NAME.keras (the Q-network, plain Keras) and
 # NAME.state.npz beside it: arrays and one JSON record, never pickle, holding everything the next step depends on.
+class SaveError(OSError):
+    """A file this command could not write (a full disk, a folder made read-only): the only failure of a save."""
+
+
 def atomic_write(path: Path, write) -> None:
     """Call write(temporary_path), then move the result to `path` in one step (os.replace)."""
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")  # the same suffix: Keras checks it
@@ -1099,7 +1240,7 @@ def atomic_write(path: Path, write) -> None:
         with contextlib.suppress(OSError):
             tmp.unlink(missing_ok=True)
         if isinstance(error, OSError):  # it names the file being written, not its temporary name
-            raise OSError(error.errno, error.strerror, str(path)) from None
+            raise SaveError(error.errno, error.strerror, str(path)) from None
         raise
 
 
@@ -1143,16 +1284,42 @@ class Checkpoint:
         self.arrays["q_network"] = weights
 
 
-def save_checkpoint(path: Path, run: Run, log_state: dict, tensorboard: bool) -> None:
+# What a state file holds, declared once: save_checkpoint writes these and resume_run reads them back. The Q-network
+# is the .keras file; these variables are arrays named NAME_i.
+VARIABLES = {
+    "target": lambda agent: agent.target_network.weights,
+    "optimizer": lambda agent: agent.optimizer.variables,
+}
+COUNTERS = ("env_steps", "episodes", "loss", "mean_q")  # Run's fields, in the record
+STREAMS = {"exploration_rng": lambda run: run.rng, "replay_rng": lambda run: run.memory.rng}  # their states too
+MEMORY_DTYPES = (np.float32, np.int32, np.float32, np.float32, bool)  # memory_FIELD per Transition field
+
+
+def save_checkpoint(path: Path, run: Run, log_state: LogState, tensorboard: bool) -> None:
     """Write `path` and its resume state beside it (the state first: a .keras file is whole only with its state)."""
-    agent, memory, envs = run.agent, run.memory, run.envs.unwrapped.envs
-    arrays = {f"target_{i}": w for i, w in enumerate(agent.target_network.get_weights())}
-    arrays |= {f"optimizer_{i}": v.numpy() for i, v in enumerate(agent.optimizer.variables)}
+    agent, memory = run.agent, run.memory
+    arrays = {f"{k}_{i}": v.numpy() for k, of in VARIABLES.items() for i, v in enumerate(of(agent))}
     columns = zip(*memory.transitions) if memory.transitions else [[]] * 5
-    dtypes = (np.float32, np.int32, np.float32, np.float32, bool)  # those of a sampled Batch
-    arrays |= {f"memory_{name}": np.array(c, d) for name, c, d in zip(Transition._fields, columns, dtypes)}
-    # Each env's episode in progress: classic-control envs keep their physics in `.state` (Box2D's keep it elsewhere,
-    # and their episodes restart on resume), its random stream, and the return and length so far.
+    arrays |= {f"memory_{name}": np.array(c, d) for name, c, d in zip(Transition._fields, columns, MEMORY_DTYPES)}
+    record = {
+        "config": dataclasses.asdict(run.config),
+        "tensorboard": tensorboard,
+        **{name: getattr(run, name) for name in COUNTERS},
+        "log": dataclasses.asdict(log_state),
+        **{name: of(run).bit_generator.state for name, of in STREAMS.items()},
+        "envs": episodes_in_progress(run),
+        "format": CHECKPOINT_FORMAT,
+        "q_digest": weights_digest(agent.q_network.get_weights()),
+    }
+    arrays |= {"observations": run.states, "record": np.array(json.dumps(record))}
+    atomic_write(state_path(path), lambda tmp: np.savez(tmp, **arrays))  # tmp ends in .npz: kept as it is
+    atomic_write(path, agent.q_network.save)
+
+
+def episodes_in_progress(run: Run) -> list[dict] | None:
+    """Each env's episode in progress: classic-control envs keep their physics in `.state` (Box2D's keep it
+    elsewhere, and their episodes restart on resume), its random stream, and the return and length so far."""
+    envs = run.envs.unwrapped.envs
     episodes = [
         {
             "state": env.unwrapped.state.tolist(),
@@ -1163,23 +1330,7 @@ def save_checkpoint(path: Path, run: Run, log_state: dict, tensorboard: bool) ->
         for i, env in enumerate(envs)
         if isinstance(getattr(env.unwrapped, "state", None), np.ndarray)
     ]
-    record = {
-        "config": dataclasses.asdict(run.config),
-        "tensorboard": tensorboard,
-        "env_steps": run.env_steps,
-        "episodes": run.episodes,
-        "loss": run.loss,
-        "mean_q": run.mean_q,
-        "log": log_state,
-        "exploration_rng": run.rng.bit_generator.state,
-        "replay_rng": memory.rng.bit_generator.state,
-        "envs": episodes if len(episodes) == len(envs) else None,
-        "format": CHECKPOINT_FORMAT,
-        "q_digest": weights_digest(agent.q_network.get_weights()),
-    }
-    arrays |= {"observations": run.states, "record": np.array(json.dumps(record))}
-    atomic_write(state_path(path), lambda tmp: np.savez(tmp, **arrays))  # tmp ends in .npz: kept as it is
-    atomic_write(path, agent.q_network.save)
+    return episodes if len(episodes) == len(envs) else None
 
 
 def read_state(checkpoint: Path) -> tuple[dict[str, np.ndarray], dict]:
@@ -1202,28 +1353,30 @@ def read_state(checkpoint: Path) -> tuple[dict[str, np.ndarray], dict]:
             f"{checkpoint} was saved by another version of this script (checkpoint format {version}, "
             f"this one reads {CHECKPOINT_FORMAT}): play can still play it, or train a new run."
         )
-    if not isinstance(record.get("log"), dict) or "standing" not in record["log"] or "q_digest" not in record:
-        raise ValueError(damaged)
+    try:
+        LogState.of(record["log"])
+        assert isinstance(record["q_digest"], str)
+    except Exception:
+        raise ValueError(damaged) from None
     return arrays, record
 
 
 def resume_run(run: Run, log: RunLog, checkpoint: Checkpoint) -> None:
     """Load a checkpoint (checked by check_resume) into a fresh run: every weight, counter and random stream."""
-    arrays, record = checkpoint.arrays, checkpoint.record
-    agent, config, envs, snapshot = run.agent, run.config, run.envs.unwrapped.envs, record["envs"]
+    arrays, record, agent, snapshot = checkpoint.arrays, checkpoint.record, run.agent, checkpoint.record["envs"]
     try:
         agent.q_network.set_weights(arrays["q_network"])
-        agent.target_network.set_weights([arrays[f"target_{i}"] for i in range(len(agent.target_network.weights))])
-        for i, variable in enumerate(agent.optimizer.variables):
-            if variable is not agent.optimizer.learning_rate:  # the settings' rate (slow_down, below)
-                variable.assign(arrays[f"optimizer_{i}"])
+        for k, of in VARIABLES.items():
+            for i, variable in enumerate(of(agent)):
+                variable.assign(arrays[f"{k}_{i}"])
+        agent.optimizer.learning_rate.assign(run.config.learning_rate)  # the settings' (slow_down, below)
         for transition in zip(*(arrays[f"memory_{name}"] for name in Transition._fields)):
             run.memory.store(*transition)
-        run.rng.bit_generator.state = record["exploration_rng"]
-        run.memory.rng.bit_generator.state = record["replay_rng"]
-        run.env_steps, run.episodes, run.loss, run.mean_q = (
-            record[k] for k in ("env_steps", "episodes", "loss", "mean_q")
-        )
+        for name in COUNTERS:
+            setattr(run, name, record[name])
+        for name, of in STREAMS.items():
+            of(run).bit_generator.state = record[name]
+        envs = run.envs.unwrapped.envs
         for i, (env, saved) in enumerate(zip(envs, snapshot if snapshot and len(snapshot) == len(envs) else [])):
             env.unwrapped.state = np.array(saved["state"])
             env.unwrapped.np_random.bit_generator.state = saved["rng"]
@@ -1232,33 +1385,15 @@ def resume_run(run: Run, log: RunLog, checkpoint: Checkpoint) -> None:
             run.states = arrays["observations"].astype(run.states.dtype)
     except (KeyError, ValueError, TypeError):
         raise ValueError(f"cannot resume from {checkpoint.path}: its saved state does not fit this run.") from None
-    if not (snapshot and len(snapshot) == len(envs)):
+    if not (snapshot and len(snapshot) == len(run.envs.unwrapped.envs)):
         log.say(f"note: the episodes in progress at {checkpoint.path.name} could not be restored; they restart.")
     if log.solved_step is not None:
         log.slow_down(run)
         log.say(
             f"note: this run passed its check at env step {log.solved_step}, so it trains on with learning rate "
-            f"{config.solved_learning_rate:g} and target tau {config.solved_target_tau:g} (the solved_* "
+            f"{run.config.solved_learning_rate:g} and target tau {run.config.solved_target_tau:g} (the solved_* "
             "settings; learning_rate and target_tau apply before a check)"
         )
-
-
-def find_checkpoint(path: str | os.PathLike, to_resume: bool) -> Path:
-    """A checkpoint, or a run's folder: its latest checkpoint (run.json names it) to resume, its best.keras to play."""
-    path = Path(path)
-    if path.name.endswith(".state.npz"):  # the state of NAME.keras: that checkpoint
-        return path.with_name(path.name.removesuffix(".state.npz") + ".keras")
-    if path.is_file() and path.suffix != ".keras":
-        raise ValueError(f"{path} is not a checkpoint: give a .keras file, or a run's folder.")
-    if path.is_dir() and not to_resume:
-        if not (path / "best.keras").is_file():
-            raise ValueError(f"{path} is a folder with no best.keras in it: give a .keras file to play.")
-        return path / "best.keras"
-    if path.is_dir() and not read_run_file(path).get("latest"):
-        raise ValueError(
-            f"{path} is not a run's folder with a checkpoint (its run.json names none): give a .keras file."
-        )
-    return path / read_run_file(path)["latest"] if path.is_dir() else path
 
 
 def load_q_network(path: str | os.PathLike, envs: gym.vector.VectorEnv | None = None) -> keras.Model:
@@ -1337,21 +1472,30 @@ def check_play(episodes: int, seed: int, max_steps: int | None, gif: str | None,
         (episodes <= 0, f"--episodes must be a positive whole number, got {episodes}."),
         (max_steps is not None and max_steps <= 0, f"--max-steps must be a positive whole number, got {max_steps}."),
         (seed < 0, f"--seed must be a whole number of at least 0, got {seed}."),
-        (
-            gif is not None and (not gif or Path(gif).is_dir() or not Path(gif).resolve().parent.is_dir()),
-            f"--gif {gif or repr(gif)} must name a file in a folder that exists, such as plots/agent.gif.",
-        ),
-        (
-            gif and Path(gif).is_file() and Path(gif).suffix.lower() != ".gif",
-            f"--gif {gif} is a file that is not a GIF: name a new file, or a GIF to replace.",
-        ),
-        (
-            gif and any((Path(gif).resolve().parent / mark).exists() for mark in ("run.json", OWNER)),
-            f"--gif {gif} lies in a run's folder, which holds only what its run writes: name a file elsewhere.",
-        ),
+        (gif is not None, gif is not None and gif_refusal(gif)),
+    ]:
+        if wrong and why:
+            raise ValueError(why)
+
+
+def gif_refusal(gif: str) -> str | None:
+    """Why --gif GIF cannot be written, if it cannot: it may only be a new file, or a GIF (by its first bytes) to
+    replace, never a device, a FIFO or a folder, and never in a run's folders."""
+    path, start = Path(gif), b""
+    with contextlib.suppress(OSError):
+        if path.is_file():
+            with open(path, "rb") as file:
+                start = file.read(6)
+    for wrong, why in [
+        (not gif, "must name a file, such as plots/agent.gif"),
+        (path.exists() and not path.is_file(), "is not a plain file (a folder, a device or a FIFO): name a file"),
+        (path.is_file() and start not in (b"GIF87a", b"GIF89a"), "is a file that is not a GIF: name a new file"),
+        (not path.resolve().parent.is_dir(), "must name a file in a folder that exists, such as plots/agent.gif"),
+        (inside_a_run(path.resolve().parent), "lies in a run's folder, which holds only what its run writes"),
     ]:
         if wrong:
-            raise ValueError(why)
+            return f"--gif {gif or repr(gif)} {why}."
+    return None
 
 
 def display() -> str:
@@ -1382,13 +1526,14 @@ def play(
     max_steps: int | None = None,
     gif: str | None = None,
     human: bool = False,
-    echo=print,
+    echo=say,
 ) -> list[float]:
     """Replay a checkpoint (or the random agent with checkpoint=None) with its greedy policy.
 
     Headless by default, every episode side by side; `human` shows them one after another in a window, in real
     time. Without `env_id`, the env the checkpoint was trained on (read from its state), else CartPole-v1."""
     check_play(episodes, seed, max_steps, gif, human)
+    load_tensorflow()  # where the command line has not yet
     with contextlib.suppress(ValueError):  # a model file alone has no state to say which env
         env_id = env_id or checkpoint and read_state(Path(checkpoint))[1]["config"]["env_id"]
     env_id = env_id or "CartPole-v1"
@@ -1481,8 +1626,8 @@ def add_train_command(commands) -> None:
         help="continue a run exactly where a checkpoint left it (weights, target network, optimizer, "
         "replay memory, random streams, episodes in progress, the CSV); a run's folder means its "
         "latest checkpoint, which goes on in the run's own folders. From any other checkpoint, or "
-        "with --name/--models-dir/--plots-dir, it is a new run. Its saved settings apply, flags "
-        "given override them",
+        "with --name/--models-dir/--plots-dir, it is a new run (beside its source, unless those "
+        "flags say where). Its saved settings apply, flags given override them",
     )
     t.add_argument(
         "--tensorboard",
@@ -1514,15 +1659,6 @@ def config_from_args(args, checkpoint: Checkpoint | None = None) -> Settings:
     return dataclasses.replace(base, **given)
 
 
-def echo(line: str, write=print) -> None:
-    """Print a line; once stdout is closed (`| head`, a closed terminal), print nothing more and go on."""
-    try:
-        write(line)
-        sys.stdout.flush()
-    except OSError:  # BrokenPipeError, or EIO from a terminal that is gone: its lines go nowhere from now on
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-
-
 def shorter(path) -> str:
     """`path` relative to this folder where that is shorter (and still names a folder), else as it is."""
     with contextlib.suppress(ValueError):  # on Windows, a path on another drive has no relative form
@@ -1539,7 +1675,11 @@ def command_line(*words) -> str:
 @contextlib.contextmanager
 def quiet_stderr():
     """What C and C++ libraries print to stderr while they load goes nowhere."""
-    stderr, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    try:
+        stderr, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    except OSError:  # stderr closed: nothing to quiet
+        yield
+        return
     os.dup2(devnull, 2)
     try:
         yield
@@ -1564,110 +1704,93 @@ def load_tensorflow() -> None:
             if os.access(cache, os.W_OK):
                 os.environ["TF_XLA_FLAGS"] = f"{flags} --tf_xla_persistent_cache_directory={cache}".strip()
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    try:
-        with quiet_stderr():
-            import keras
-            import tensorflow as tf
-            from keras import layers
-    except ImportError as error:  # Ctrl-C while a compiled module initialises: pybind11 raises this from it
-        if isinstance(error.__cause__, KeyboardInterrupt):
-            raise KeyboardInterrupt from None
-        raise
+    with quiet_stderr():
+        import keras
+        import tensorflow as tf
+        from keras import layers
     with contextlib.suppress(RuntimeError):  # fixed already where TensorFlow ran an op before this
         tf.config.threading.set_intra_op_parallelism_threads(1)  # one thread per pool: the network is tiny,
         tf.config.threading.set_inter_op_parallelism_threads(1)  # and a run repeats bit for bit
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    OUT.dead = ERR.dead = False
     try:
-        if noting:  # the file is loaded: from here Ctrl-C is the KeyboardInterrupt below
-            signal.signal(signal.SIGINT, signal.default_int_handler)
-        if loading_stopped:
-            return 130
+        if STOPS.caught:  # a signal while the file loaded: nothing started, nothing to save
+            raise KeyboardInterrupt
         args = build_parser().parse_args(argv)
         if args.command == "play":
             return play_command(args)
         log = train_command(args)
     except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
+        say(f"error: {error}", ERR)
         return 2
-    except KeyboardInterrupt:  # Ctrl-C while playing or starting up: nothing to save
-        return 130
-    return report(args, log)
+    except KeyboardInterrupt:  # a signal while playing or starting up: nothing to save
+        return 128 + (STOPS.caught or [signal.SIGINT])[0]
+    return last_lines(args, argv, log)
 
 
 def play_command(args) -> int:
     if args.random == (args.checkpoint is not None):
         raise ValueError("give either a CHECKPOINT to play or --random, not both or neither.")
-    check_play(args.episodes, args.seed, args.max_steps, args.gif, args.human)
     checkpoint = args.checkpoint and find_checkpoint(args.checkpoint, to_resume=False)
-    load_tensorflow()
+    STOPS.raising = True  # nothing to save: a signal ends the command at once
     try:
-        play(checkpoint, args.env, args.episodes, args.seed, args.max_steps, args.gif, args.human, echo)
-    except OSError as error:  # the GIF: a full disk, a folder that cannot be written
-        print(f"error: could not write {error.filename} ({error.strerror}).", file=sys.stderr)
+        play(checkpoint, args.env, args.episodes, args.seed, args.max_steps, args.gif, args.human)
+    except SaveError as error:  # the GIF: a full disk, a folder that cannot be written
+        say(f"error: could not write {error.filename} ({error.strerror}).", ERR)
         return 1
+    finally:
+        STOPS.raising = False
     return 0
 
 
 def train_command(args) -> RunLog:
-    """Train: a resume's run locked first, then its checkpoint read once; the settings; TensorFlow; the run."""
-    checkpoint, held = None, None
+    """Train: where the run goes decided once (its lock, run.json and checkpoint read), the settings, TensorFlow."""
     if args.resume == "":
         raise ValueError("--resume needs a checkpoint (a .keras file) or a run's folder, got ''.")
+    plan = plan_run(args.resume, args.models_dir, args.plots_dir, args.name)
     try:
-        if args.resume:
-            held = hold_run(Path(args.resume), args.name or args.models_dir or args.plots_dir)
-            checkpoint = Checkpoint.read(find_checkpoint(args.resume, to_resume=True))
-        config = config_from_args(args, checkpoint)
+        config = config_from_args(args, plan.checkpoint)
         check_settings(config)
         load_tensorflow()
-        return train_and_save(
-            config, args.models_dir, args.plots_dir, checkpoint, not args.quiet, args.tensorboard, args.name, held
-        )
+        if STOPS.caught:  # while TensorFlow loaded: no folder made yet
+            raise KeyboardInterrupt
+        return train_and_save(config, progress=not args.quiet, tensorboard=args.tensorboard, plan=plan)
     finally:
-        if held is not None:
-            held.close()
+        if plan.run_lock is not None:
+            plan.run_lock.close()
 
 
-def report(args, log: RunLog) -> int:
-    """The train command's last lines and its exit status, whatever signal comes now: all is saved."""
-    previous = {s: signal.signal(s, signal.SIG_IGN) for s in STOP_SIGNALS}
-    try:
-        return last_lines(args, log)
-    finally:
-        for s, old in previous.items():
-            signal.signal(s, old)
-
-
-def last_lines(args, log: RunLog) -> int:
-    """Print how the run ended; where it stopped early, the command that goes on from its last checkpoint."""
-    last = log.last_checkpoint
-    own = last is not None and last.parent.resolve() == log.paths.models_dir.resolve()
-    given = (("--name", args.name), ("--models-dir", args.models_dir), ("--plots-dir", args.plots_dir))
-    flags = [] if own else [word for flag, value in given if value for word in (flag, value)]  # to be a new run again
-    path = os.path.join(".", last) if str(last).startswith("-") else last  # not to be read as a flag
-    quiet = ["--quiet"] if args.quiet else []
-    # The command that resumes: the interpreter (relative where shorter) and the script as this command ran them.
-    again = f"continue with: {command_line(shorter(sys.executable), sys.argv[0], 'train', *quiet, '--resume', path)}"
-    again += f" {command_line(*flags)}" if flags else ""
+def last_lines(args, argv: list[str], log: RunLog) -> int:
+    """Print how the run ended; where it stopped early, the command that goes on: `--resume RUN` where the run has
+    a latest checkpoint (its run.json says where to go on, whatever this command printed), else this command again."""
+    latest = log.paths.info.get("latest")
+    folder = shorter(log.paths.models_dir)
+    folder = os.path.join(".", folder) if folder.startswith("-") else folder  # not to be read as a flag
+    words = ["train", *(["--quiet"] if args.quiet else []), "--resume", folder] if latest else argv
+    again = f"continue with: {command_line(shorter(sys.executable), sys.argv[0], *words)}"
     if log.save_error is not None:
-        kept = f"the run's last good checkpoint is {last}" if own else f"{log.paths.name} saved no checkpoint yet"
-        kept += "" if own or last is None else f"; the one it started from, {last}, stays as it was"
-        print(f"error: could not write {log.save_error.filename} ({log.save_error.strerror}); {kept}", file=sys.stderr)
-        echo(again if last else "train again once the disk has room")
+        kept = f"the run's last good checkpoint is {log.last_checkpoint}" if latest else "it saved no checkpoint"
+        say(f"error: could not write {log.save_error.filename} ({log.save_error.strerror}); {kept}", ERR)
+        say(again)
         return 1
     if log.signal is not None:
-        echo(f"stopped by {signal.Signals(log.signal).name}: saved {last}, {log.paths.log} and {log.paths.plot}")
-        echo(again)
+        saved = f"saved {log.paths.models_dir / latest}, {log.paths.log} and {log.paths.plot}"
+        say(f"stopped by {signal.Signals(log.signal).name}: {saved}")
+        say(again)
         return 128 + log.signal
     best = f"best greedy evaluation {log.standing.best_screen:.1f} at episode {log.best_episode}"
-    echo(f"done: {log.paths.name}, {len(log.returns)} episodes; {best} -> {log.paths.best}")
-    echo(f"log: {log.paths.log}  plot: {log.paths.plot}")
+    say(f"done: {log.paths.name}, {len(log.returns)} episodes; {best} -> {log.paths.best}")
+    say(f"log: {log.paths.log}  plot: {log.paths.plot}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    status = main()
+    for number in STOP_SIGNALS:  # all is saved and said: ignored as the interpreter exits, which would otherwise
+        signal.signal(number, signal.SIG_IGN)  # give them back their default (ending the process, with -2)
+    sys.exit(status)
 else:  # imported (the notebook, the tests): TensorFlow now
     load_tensorflow()

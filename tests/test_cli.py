@@ -1,6 +1,5 @@
 """The command line as a user meets it: train and play as subprocesses, headless; signals; a Windows-like Python."""
 
-import builtins
 import csv
 import json
 import os
@@ -216,7 +215,7 @@ def test_a_signal_saves_everything_and_the_printed_line_resumes_the_run(tmp_path
     assert "--quiet" in again and words[1] == prefix[1] and words[2:4] == ["train", "--resume"], (
         words
     )  # the script as it was typed
-    assert (cwd / words[4]).resolve() == (models / dqn.read_run_file(models)["latest"]).resolve()
+    assert (cwd / words[4]).resolve() == models.resolve()  # the run's folder: its run.json names the latest
     stopped_rows = read_log(plots)
     result = subprocess.run(["bash", "-c", again], cwd=cwd, capture_output=True, text=True, timeout=300,
                             env=headless_env())  # fmt: skip
@@ -299,26 +298,6 @@ def test_a_python_without_the_requirements_is_told_so_in_one_line(tmp_path):
                             text=True, timeout=60, env=headless_env())  # fmt: skip
     assert result.returncode == 1 and result.stdout == "" and len(result.stderr.splitlines()) == 1
     assert result.stderr.startswith("error: No module named ") and "requirements.txt" in result.stderr
-
-
-@pytest.mark.parametrize("cause", [KeyboardInterrupt(), None])
-def test_ctrl_c_while_tensorflow_initialises_a_compiled_module_is_ctrl_c(monkeypatch, cause):
-    """pybind11 raises a KeyboardInterrupt in a module's initialisation as ImportError("initialization failed") from
-    it (the long stateful run met one): still Ctrl-C, exit 130 in silence; an ImportError of its own stays one."""
-    real_import = builtins.__import__
-
-    def interrupted_import(name, *args, **kwargs):
-        if name == "tensorflow":
-            raise ImportError("initialization failed") from cause
-        return real_import(name, *args, **kwargs)
-
-    monkeypatch.setattr(builtins, "__import__", interrupted_import)
-    if cause is None:
-        with pytest.raises(ImportError, match="initialization failed"):
-            dqn.load_tensorflow()
-    else:
-        code, out, err = main_lines(dqn.main, ["play", "--random", "--episodes", "1"])
-        assert (code, out, err) == (130, [], [])
 
 
 def test_a_reader_that_stops_reading_never_stops_training(tmp_path):

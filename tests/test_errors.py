@@ -5,11 +5,14 @@ import os
 import shlex
 import shutil
 import subprocess
+import sys
+import time
+from pathlib import Path
 
 import keras
 import numpy as np
 import pytest
-from conftest import SCRIPT, SHIPPED, TINY, hashes, main_lines, run_cli
+from conftest import SCRIPT, SHIPPED, TINY, hashes, headless_env, main_lines, run_cli
 from keras import layers
 
 import dqn_cartpole as dqn
@@ -54,7 +57,7 @@ def refused(argv, cwd, stdout=()) -> str:
         (["play", "{d}/acrobot.keras"], "acrobot.keras maps (6,) to (3,), but CartPole-v1 needs (4,) to (2,)"),
         (["play", "{d}/lambda.keras"], "{d}/lambda.keras carries code"),
         (["play", str(SHIPPED), "--gif", "{d}/no/such/folder/x.gif"], "--gif {d}/no/such/folder/x.gif must name"),
-        (["play", str(SHIPPED), "--gif", "{d}"], "--gif {d} must name a file"),
+        (["play", str(SHIPPED), "--gif", "{d}"], "--gif {d} is not a plain file (a folder"),
         (["play", "{d}"], "{d} is a folder with no best.keras in it"),
         (["play", str(SHIPPED), "--episodes", "0"], "--episodes must be a positive whole number, got 0"),
         (["play", str(SHIPPED), "--seed", "-1"], "--seed must be a whole number of at least 0, got -1"),
@@ -95,7 +98,7 @@ def refused(argv, cwd, stdout=()) -> str:
         (["train", "--plots-dir", "unplugged/plots"], "which is not there (a disk not mounted?)"),
         (["train", "--resume", ""], "--resume needs a checkpoint (a .keras file) or a run's folder, got ''"),
         (["train", "--resume", "{d}/README.md"], "{d}/README.md is not a checkpoint: give a .keras file"),
-        (["train", "--resume", "{d}/listed"], "{d}/listed is not a run's folder with a checkpoint"),
+        (["train", "--resume", "{d}/listed"], "{d}/listed/run.json is damaged"),
         (["play", str(SHIPPED), "--gif", ""], "--gif '' must name a file"),
         (["play", str(SHIPPED), "--gif", "{d}/README.md"], "--gif {d}/README.md is a file that is not a GIF"),
         (["play", str(SHIPPED), "--gif", "a_run/agent.gif"], "--gif a_run/agent.gif lies in a run's folder"),
@@ -213,30 +216,21 @@ def test_a_plots_folder_replaced_by_a_file_before_a_resume_gets_one_line(tmp_pat
     assert code == 2 and os.path.relpath(plots) in err[0], err  # refused before it trains
 
 
-def test_a_plots_folder_replaced_by_a_file_mid_run_gets_one_line(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    plots = tmp_path / "plots" / "CartPole-v1_1"
-    make_envs = dqn.make_envs
-
-    def envs_whose_plots_go(env_id, num_envs):  # at env step 400, the run's plots folder becomes a file
-        envs, steps = make_envs(env_id, num_envs), [0]
-        step = envs.step
-
-        def stepping(actions):
-            steps[0] += num_envs
-            if steps[0] == 400:
-                shutil.rmtree(plots)
-                plots.write_text("a file\n")
-            return step(actions)
-
-        envs.step = stepping
-        return envs
-
-    monkeypatch.setattr(dqn, "make_envs", envs_whose_plots_go)
-    code, out, err = main_lines(dqn.main, ["train", *SMALL, "--total-steps", "1600"])
-    no_traceback(code, out, err)
-    assert code == 1 and f"could not write plots/{plots.name}/training_log.csv" in err[0], err
-    assert out[-1].startswith("continue with: ") and out[-1].endswith(".keras"), out
+def test_a_plots_folder_replaced_by_a_file_mid_run_gets_one_line(tmp_path):
+    """From outside, once the run has saved: its next save fails, in one line, and says how to go on."""
+    models, plots = tmp_path / "models" / "CartPole-v1_1", tmp_path / "plots" / "CartPole-v1_1"
+    train = subprocess.Popen([sys.executable, str(SCRIPT), "train", *SMALL, "--total-steps", "4000", "--no-early-stop",
+                              "--checkpoint-every", "3"], cwd=tmp_path, env=headless_env(), stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)  # fmt: skip
+    while not (models / "run.json").is_file() or not dqn.read_run_file(models).get("latest"):
+        assert train.poll() is None, train.communicate()
+        time.sleep(0.02)
+    shutil.rmtree(plots)
+    plots.write_text("a file\n")
+    out, err = train.communicate(timeout=300)
+    err = err.strip().splitlines()
+    assert train.returncode == 1 and len(err) == 1 and f"could not write plots/{plots.name}/" in err[0], err
+    assert out.strip().splitlines()[-1].endswith("--resume models/CartPole-v1_1"), out
 
 
 @pytest.fixture
@@ -302,7 +296,7 @@ def test_a_disk_that_fills_mid_run_stops_with_one_line_and_the_last_good_checkpo
     dqn.read_state(disk / good)  # whole: it loads
     dqn.load_q_network(disk / good)
     again = result.stdout.strip().splitlines()[-1]
-    assert again.startswith("continue with: ") and shlex.split(again)[-1] == good, again
+    assert again.startswith("continue with: ") and shlex.split(again)[-1] == str(Path(good).parent), again
     assert str(SCRIPT) in again
     remount("size=64m")  # room again: the checkpoint resumes, as the line says, in its run's folders
     code, out, err = main_lines(dqn.main, ["train", "--resume", str(disk / good), "--quiet"])

@@ -1,104 +1,92 @@
-"""An interrupted run, resumed, is the same run: Ctrl-C at any step, --resume, identical CSV and weights."""
+"""An interrupted run, resumed, is the same run: Ctrl-C from outside, its continue line, identical CSV and weights."""
 
 import csv
 import dataclasses
 import json
-import os
+import shlex
 import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
+from conftest import SCRIPT, headless_env, run_cli
 
 import dqn_cartpole as dqn
 
 DEFAULT = dqn.Settings(seed=5, total_steps=3000, eval_every=1000, eval_episodes=3, checkpoint_every=10)
 ARTICLE = dataclasses.replace(dqn.ARTICLE, seed=5, total_steps=1200, eval_every=400, eval_episodes=3)
+FLAGS = {
+    "default": ["--seed", "5", "--total-steps", "3000", "--eval-every", "1000", "--eval-episodes", "3"],
+    "article": ["--preset", "article", "--seed", "5", "--total-steps", "1200", "--eval-every", "400",
+                "--eval-episodes", "3"],
+}  # fmt: skip
 
 
-def ctrl_c_at(monkeypatch, env_steps: int | None):
-    """Send this process a real SIGINT during the vector step that reaches `env_steps`."""
-    make_envs = dqn.make_envs
-
-    def envs_that_interrupt(env_id, num_envs):
-        envs = make_envs(env_id, num_envs)
-        step, done = envs.step, [0]
-
-        def stepping(actions):
-            done[0] += num_envs
-            if done[0] == env_steps:
-                os.kill(os.getpid(), signal.SIGINT)
-            return step(actions)
-
-        envs.step = stepping
-        return envs
-
-    monkeypatch.setattr(dqn, "make_envs", envs_that_interrupt)
-
-
-def rows_without_wall_time(log) -> list[dict]:
-    with open(log.paths.log, newline="") as f:
+def rows_without_wall_time(path) -> list[dict]:
+    with open(path, newline="") as f:
         return [{k: v for k, v in row.items() if k != "wall_seconds"} for row in csv.DictReader(f)]
 
 
-def final_weights(log) -> list[np.ndarray]:
-    return dqn.load_q_network(log.last_checkpoint).get_weights()
+def final_weights(models) -> list[np.ndarray]:
+    return dqn.load_q_network(models / dqn.read_run_file(models)["latest"]).get_weights()
 
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
-    """Each config's run without an interruption: its CSV and final weights."""
+    """Each setting's run from the command line without an interruption: its CSV and final weights."""
     results = {}
-    for name, config in (("default", DEFAULT), ("article", ARTICLE)):
+    for name, flags in FLAGS.items():
         folder = tmp_path_factory.mktemp(name)
-        log = dqn.train_and_save(config, folder / "m", folder / "p", progress=False)
-        results[name] = rows_without_wall_time(log), final_weights(log), log
+        assert run_cli("train", *flags, "--quiet", cwd=folder).returncode == 0
+        run = "CartPole-v1_1"
+        results[name] = (
+            rows_without_wall_time(folder / "plots" / run / "training_log.csv"),
+            final_weights(folder / "models" / run),
+        )
     return results
 
 
-def interrupt_points(name: str, log) -> dict[str, int]:
-    config = DEFAULT if name == "default" else ARTICLE
-    evaluated = [row["env_steps"] for row in log.rows if row["eval_return"] != ""]
-    return {
-        "before learning starts": config.learning_starts // 2 // config.num_envs * config.num_envs,
-        "mid-episode, while learning": (config.total_steps // 2) // config.num_envs * config.num_envs + config.num_envs,
-        "right after an evaluation": evaluated[1],
-    }
-
-
 @pytest.mark.parametrize("name", ["default", "article"])
-@pytest.mark.parametrize(
-    "point", ["before learning starts", "mid-episode, while learning", "right after an evaluation"]
-)
-def test_an_interrupted_and_resumed_run_equals_the_uninterrupted_one(tmp_path, monkeypatch, uninterrupted, name, point):
-    config = DEFAULT if name == "default" else ARTICLE
-    expected_rows, expected_weights, log = uninterrupted[name]
-    at = interrupt_points(name, log)[point]
-    models, plots = tmp_path / "m", tmp_path / "p"
-    with monkeypatch.context() as patch:
-        ctrl_c_at(patch, at)
-        stopped = dqn.train_and_save(config, models, plots, progress=False)
-    assert stopped.signal == signal.SIGINT and stopped.rows[-1]["env_steps"] <= at
-    before = set(models.rglob("*")) | set(plots.rglob("*"))
-    resumed = dqn.train_and_save(config, resume=stopped.last_checkpoint, progress=False)
-    assert stopped.paths.name == resumed.paths.name == "CartPole-v1_1"  # the same run, in its own folders:
-    assert resumed.paths.models_dir.resolve() == stopped.paths.models_dir.resolve()
-    assert resumed.paths.plots_dir.resolve() == stopped.paths.plots_dir.resolve()
-    assert sorted(p.name for p in models.iterdir()) == ["CartPole-v1_1"] == sorted(p.name for p in plots.iterdir())
-    assert before <= set(models.rglob("*")) | set(plots.rglob("*"))
-    assert rows_without_wall_time(resumed) == expected_rows
-    assert all(np.array_equal(a, b) for a, b in zip(final_weights(resumed), expected_weights, strict=True))
+@pytest.mark.parametrize("delay", [0.0, 0.4, 1.5])  # after the run's first checkpoint
+def test_an_interrupted_and_resumed_run_equals_the_uninterrupted_one(tmp_path, uninterrupted, name, delay):
+    """Ctrl-C from outside at a drawn moment, then the continue line, as a user pastes it: the same run."""
+    expected_rows, expected_weights = uninterrupted[name]
+    models, plots = tmp_path / "models" / "CartPole-v1_1", tmp_path / "plots" / "CartPole-v1_1"
+    train = subprocess.Popen([sys.executable, str(SCRIPT), "train", *FLAGS[name], "--quiet"], cwd=tmp_path,
+                             env=headless_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    while not (models / "run.json").is_file() or not dqn.read_run_file(models).get("latest"):
+        assert train.poll() is None, train.communicate()
+        time.sleep(0.02)
+    time.sleep(delay)
+    train.send_signal(signal.SIGINT)
+    out, err = train.communicate(timeout=120)
+    if train.returncode == 0:  # it had ended before the signal came: nothing to resume
+        pytest.skip("the run ended before the signal")
+    assert train.returncode == 130 and "Traceback" not in err, err
+    before = set(tmp_path.rglob("*"))
+    again = shlex.split(out.strip().splitlines()[-1].removeprefix("continue with: "))
+    resumed = subprocess.run(again, cwd=tmp_path, env=headless_env(), capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0 and resumed.stdout.startswith("resuming CartPole-v1_1 at "), resumed.stderr
+    assert sorted(p.name for p in (tmp_path / "models").iterdir()) == ["CartPole-v1_1"]
+    assert before <= set(tmp_path.rglob("*"))
+    assert rows_without_wall_time(plots / "training_log.csv") == expected_rows
+    assert all(np.array_equal(a, b) for a, b in zip(final_weights(models), expected_weights, strict=True))
 
 
 def test_a_periodic_checkpoint_resumes_exactly_too(tmp_path, uninterrupted):
-    expected_rows, expected_weights, _ = uninterrupted["default"]
+    expected_rows, expected_weights = uninterrupted["default"]
     first = dqn.train_and_save(DEFAULT, tmp_path / "m", tmp_path / "p", progress=False)
     periodic = sorted(first.paths.models_dir.glob("episode_*.keras"))[1]
     for path in (first.paths.log, *first.paths.models_dir.glob("best.*")):
         path.unlink()  # resume must not need anything but the checkpoint
     resumed = dqn.train_and_save(DEFAULT, resume=periodic, progress=False)  # an older checkpoint: a new run
     assert resumed.paths.name == "CartPole-v1_2" and resumed.paths.models_dir.parent == tmp_path / "m"
-    assert rows_without_wall_time(resumed) == expected_rows
-    assert all(np.array_equal(a, b) for a, b in zip(final_weights(resumed), expected_weights, strict=True))
+    assert rows_without_wall_time(resumed.paths.log) == expected_rows
+    assert all(
+        np.array_equal(a, b) for a, b in zip(final_weights(resumed.paths.models_dir), expected_weights, strict=True)
+    )
 
 
 def test_the_state_file_holds_the_memory_in_order_and_no_pickle(tmp_path):

@@ -9,6 +9,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -179,21 +180,22 @@ def test_a_run_ending_on_its_budget_is_evaluated_at_its_last_step(tmp_path, seed
 
 
 # ---- Signals around the loop: during set-up, and after the run's last step ------------------------------------
-def test_a_signal_during_set_up_still_saves_a_resumable_checkpoint(tmp_path, monkeypatch):
-    make_run = dqn.new_run
-
-    def interrupted_set_up(config):
-        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C while TensorFlow builds the networks
-        return make_run(config)
-
-    monkeypatch.setattr(dqn, "new_run", interrupted_set_up)
-    log = dqn.train_and_save(SHORT, tmp_path / "m", tmp_path / "p", progress=False)
-    assert log.signal == signal.SIGINT and log.last_checkpoint.name == "episode_0000.keras"
-    assert dqn.read_state(log.last_checkpoint)[1]["env_steps"] == 0
-    assert log.paths.log.is_file() and log.paths.plot.is_file()
-    monkeypatch.undo()
-    again = dqn.train_and_save(SHORT, resume=log.last_checkpoint, progress=False)
-    assert again.paths.name == log.paths.name and again.signal is None and again.rows[-1]["env_steps"] == 800
+@pytest.mark.parametrize("delay", [0.3, 2.0, 5.0, 8.0])  # (in the interpreter's first milliseconds: Python's own)
+def test_a_signal_from_outside_while_the_command_starts_leaves_nothing_or_a_resumable_run(tmp_path, delay):
+    """While the modules load, TensorFlow starts or the networks are built: nothing made, or a run that resumes."""
+    train = subprocess.Popen([sys.executable, str(SCRIPT), "train", *TINY], cwd=tmp_path, env=headless_env(),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    time.sleep(delay)
+    train.send_signal(signal.SIGINT)
+    out, err = train.communicate(timeout=120)
+    assert train.returncode in (0, 130) and "Traceback" not in err and not err.strip(), (train.returncode, err)
+    run = tmp_path / "models" / "CartPole-v1_1"
+    if train.returncode == 0 or not run.exists():  # it had ended, or nothing had been made
+        assert train.returncode == 0 or not (tmp_path / "models").exists() and not out
+        return
+    assert out.strip().splitlines()[-1].endswith("--resume models/CartPole-v1_1"), out
+    again = run_cli("train", "--resume", str(run), "--quiet", cwd=tmp_path)
+    assert again.returncode == 0 and again.stdout.startswith("resuming CartPole-v1_1 at "), again.stderr
 
 
 def test_a_signal_in_the_last_step_leaves_the_run_finished(tmp_path, monkeypatch):
@@ -327,18 +329,3 @@ def test_a_resume_started_while_its_run_finishes_waits_for_nothing_and_forks_not
     finally:
         held.close()
     assert sorted(p.name for p in (tmp_path / "m").iterdir()) == ["CartPole-v1_1"]
-
-
-def test_a_fork_that_saves_nothing_names_its_source_and_keeps_its_flags(tmp_path, monkeypatch):
-    log = dqn.train_and_save(SHORT, tmp_path / "m", tmp_path / "p", progress=False)
-    source = sorted(log.paths.models_dir.glob("episode_*.keras"))[0]
-
-    def full_disk(path, run, log_state, tensorboard):
-        raise OSError(28, "No space left on device", str(path))
-
-    monkeypatch.setattr(dqn, "save_checkpoint", full_disk)
-    other = tmp_path / "elsewhere"
-    code, out, err = resume_lines([source, "--total-steps", "1600", "--models-dir", other / "m", "--plots-dir",
-                                   other / "p"])  # fmt: skip
-    assert code == 1 and "saved no checkpoint yet; the one it started from, " in err[0] and str(source) in err[0], err
-    assert out[-1].startswith("continue with: ") and f"--models-dir {other / 'm'}" in out[-1], out
