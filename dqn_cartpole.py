@@ -712,9 +712,14 @@ def owner(plots: Path) -> str | None:
 
 
 def inside_a_run(path: Path) -> Path | None:
-    """The run folder (one holding run.json or .owner) that `path` is, or lies in."""
+    """The run folder (a models folder: run.json and .lock; a plots folder: .owner) that `path` is, or lies in."""
     real = Path(path).resolve()
-    return next((p for p in (real, *real.parents) if (p / "run.json").exists() or (p / OWNER).exists()), None)
+    runs = (
+        p
+        for p in (real, *real.parents)
+        if (p / "run.json").is_file() and (p / ".lock").exists() or (p / OWNER).exists()
+    )
+    return next(runs, None)
 
 
 def lock(folder: Path):
@@ -757,21 +762,17 @@ def check_root(root: Path) -> None:
             raise ValueError(f"cannot make the run's folders in {root}: {why}.")
 
 
-def taken_numbers(roots: tuple[Path, Path], prefix: str) -> set[int]:
-    """The N of every PREFIX_N that a folder in either root, or a plots folder's .owner, already names."""
-    pattern, names = re.compile(re.escape(prefix) + r"_(\d+)"), []
-    for root in filter(Path.is_dir, roots):
-        for folder in root.iterdir():
-            names += [folder.name, Path(owner(folder) or "").name]
-    return {int(m[1]) for name in names if (m := pattern.fullmatch(name))}
-
-
 def make_run_folders(roots: tuple[Path, Path], prefix: str, info: dict) -> RunPaths:
-    """Make PREFIX_N in both roots for the first N above those taken: one mkdir each, which fails where the folder
-    exists, so that no other run's files are ever written over. Then its run.json and .owner; refused in one line."""
+    """Make PREFIX_N in both roots for the first N above every N that a folder in either, or an .owner, names: one
+    mkdir each, which fails where the folder exists, so that no other run's files are ever written over. Then its
+    run.json and .owner; refused in one line."""
+    pattern, names = re.compile(re.escape(prefix) + r"_(\d+)"), []
     for root in roots:
-        check_root(root)
-    for number in itertools.count(max(taken_numbers(roots, prefix), default=0) + 1):
+        names += [
+            name for p in (root.iterdir() if root.is_dir() else []) for name in (p.name, Path(owner(p) or "").name)
+        ]
+    taken = [int(m[1]) for name in names if (m := pattern.fullmatch(name))]  # by a folder, or a plots folder's .owner
+    for number in itertools.count(max(taken, default=0) + 1):
         paths = RunPaths(roots[0] / f"{prefix}_{number}", roots[1] / f"{prefix}_{number}")
         made = []
         try:
@@ -833,21 +834,25 @@ def plan_run(resume, models_dir=None, plots_dir=None, name: str | None = None) -
     if name is not None and not re.fullmatch(r"[^\W_][\w.-]{0,79}", name):  # letters and digits of any script
         raise ValueError(f"--name {name!r} must be 1-80 letters, digits, '.', '_' or '-', the first a letter or digit.")
     given = (Path(models_dir or "models"), Path(plots_dir or "plots"))
-    if resume is None:
-        return Plan(given, name)
-    path = Path(resume)
+    plan = Plan(given, name) if resume is None else resume_plan(Path(resume), models_dir, plots_dir, name, given)
+    for root in plan.roots if plan.paths is None else ():  # where a new run would go: refused before TensorFlow
+        check_root(root)
+    return plan
+
+
+def resume_plan(path: Path, models_dir, plots_dir, name, given) -> Plan:
     folder = (path if path.is_dir() else path.parent).resolve()
     try:  # a folder with no run.json is no run: nothing to lock, nothing written into it
         run_lock, busy = (lock(folder) if (folder / "run.json").exists() else None), None
     except ValueError as error:  # another command trains the run: a fork from an older checkpoint only reads it
         run_lock, busy = None, error
-    plan = resume_plan(path, folder, run_lock, busy, (models_dir, plots_dir, name), given)
+    plan = in_place_or_fork(path, folder, run_lock, busy, (models_dir, plots_dir, name), given)
     if run_lock is not None and plan.run_lock is None:
         run_lock.close()
     return plan
 
 
-def resume_plan(path: Path, folder: Path, run_lock, busy, asked, given) -> Plan:
+def in_place_or_fork(path: Path, folder: Path, run_lock, busy, asked, given) -> Plan:
     info = read_run_file(folder)
     checkpoint = find_checkpoint(path, info)
     home = info.get("folder") == str(folder)
@@ -905,9 +910,16 @@ def find_checkpoint(path: Path, info: dict | None = None, to_resume: bool = True
 
 def open_run(plan: Plan, settings: Settings) -> tuple[RunPaths, object, LogState]:
     """The run's folders, held, and the log state it carries on from: a resume's own, or a new run's."""
-    if plan.paths is not None:
-        reclaim_plots(plan.paths)
-        return plan.paths, plan.run_lock, LogState.of(plan.checkpoint.record["log"])
+    paths = plan.paths
+    if paths is not None:  # in place: its plots folder there, its own, rid of a killed save's leftovers
+        try:
+            paths.plots_dir.mkdir(parents=True, exist_ok=True)
+            (paths.plots_dir / OWNER).write_text(str(paths.models_dir.resolve()))
+            for stale in [*paths.models_dir.glob(".*.tmp.*"), *paths.plots_dir.glob(".*.tmp.*")]:
+                stale.unlink()
+        except OSError as error:
+            raise ValueError(f"cannot make the run's plots folder {paths.plots_dir} ({error.strerror}).") from None
+        return paths, plan.run_lock, LogState.of(plan.checkpoint.record["log"])
     source = plan.checkpoint and str(plan.checkpoint.path.resolve())
     paths = make_run_folders(
         plan.roots, plan.prefix or settings.env_id, {"resumed_from": source, "settings": dataclasses.asdict(settings)}
@@ -918,17 +930,6 @@ def open_run(plan: Plan, settings: Settings) -> tuple[RunPaths, object, LogState
     saved = LogState.of(plan.checkpoint.record["log"])
     fresh = Standing(screened_at=saved.standing.screened_at, solved_at=saved.standing.solved_at)
     return paths, run_lock, dataclasses.replace(saved, checkpoints=[], standing=fresh)  # a new best.keras, checkpoints
-
-
-def reclaim_plots(paths: RunPaths) -> None:
-    """A run's plots folder as a resume in place needs it: there, its own, and rid of a killed save's leftovers."""
-    try:
-        paths.plots_dir.mkdir(parents=True, exist_ok=True)  # made again where it was deleted
-        (paths.plots_dir / OWNER).write_text(str(paths.models_dir.resolve()))
-        for stale in [*paths.models_dir.glob(".*.tmp.*"), *paths.plots_dir.glob(".*.tmp.*")]:  # of a killed save
-            stale.unlink()
-    except OSError as error:
-        raise ValueError(f"cannot make the run's plots folder {paths.plots_dir} ({error.strerror}).") from None
 
 
 # ---- The bookkeeping: CSV rows, evaluations, best.keras and checkpoints, progress bar, TensorBoard ----
@@ -1313,7 +1314,11 @@ def save_checkpoint(path: Path, run: Run, log_state: LogState, tensorboard: bool
     }
     arrays |= {"observations": run.states, "record": np.array(json.dumps(record))}
     atomic_write(state_path(path), lambda tmp: np.savez(tmp, **arrays))  # tmp ends in .npz: kept as it is
-    atomic_write(path, agent.q_network.save)
+    try:
+        atomic_write(path, agent.q_network.save)
+    except SaveError:
+        state_path(path).unlink(missing_ok=True)  # a state without its model is no checkpoint
+        raise
 
 
 def episodes_in_progress(run: Run) -> list[dict] | None:

@@ -180,19 +180,21 @@ def test_a_fork_typed_from_inside_its_source_or_through_a_link_goes_beside_it(tm
 # 8. A fork of a moved run takes a name no folder and no .owner names; the original, moved back, is untouched by it.
 def test_a_fork_of_a_moved_run_never_takes_a_name_in_use(tmp_path):
     source = a_run(tmp_path)
-    (tmp_path / "archive").mkdir()
-    shutil.move(source, tmp_path / "archive")
+    for folder, away in ((source, "archive"), (tmp_path / "plots" / "CartPole-v1_1", "archived-plots")):
+        (tmp_path / away).mkdir()
+        shutil.move(folder, tmp_path / away)  # both of the run's folders moved away
     fork = run_cli("train", "--resume", "archive/CartPole-v1_1", "--total-steps", "2400", "--quiet", cwd=tmp_path)
     assert fork.returncode == 0, fork.stderr
-    assert not (tmp_path / "models" / "CartPole-v1_1").exists()
-    forks = [p for root in ("models", "archive", "plots") for p in (tmp_path / root).glob("CartPole-v1_*")]
-    made = {p.name for p in forks} - {"CartPole-v1_1"}
-    assert len(made) == 1, forks
-    theirs = hashes(*(p for p in forks if p.name in made))
-    shutil.move(tmp_path / "archive" / "CartPole-v1_1", tmp_path / "models")
+    made = [
+        p for root in ("models", "plots", "archive") if (tmp_path / root).is_dir() for p in (tmp_path / root).iterdir()
+    ]
+    assert {p.name for p in made} == {"CartPole-v1_1", "CartPole-v1_2"} and len(made) == 3, made
+    theirs = hashes(*(p for p in made if p.name == "CartPole-v1_2"))
+    shutil.move(tmp_path / "archive" / "CartPole-v1_1", tmp_path / "models")  # and back again
+    shutil.move(tmp_path / "archived-plots" / "CartPole-v1_1", tmp_path / "plots")
     back = run_cli("train", "--resume", "models/CartPole-v1_1", "--total-steps", "2400", "--quiet", cwd=tmp_path)
     assert back.returncode == 0 and back.stdout.startswith("resuming CartPole-v1_1"), back.stdout + back.stderr
-    assert hashes(*(p for p in forks if p.name in made)) == theirs
+    assert hashes(*(p for p in made if p.name == "CartPole-v1_2")) == theirs
 
 
 # 9. Roots inside another run's folders are refused before anything is made.

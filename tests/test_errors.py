@@ -110,6 +110,7 @@ def test_bad_input_gets_one_clear_line_and_nothing_is_written(bad_files, tmp_pat
     (tmp_path / "unplugged").symlink_to(tmp_path / "usb" / "models")  # a link to a folder that is not there
     (tmp_path / "a_run").mkdir()
     (tmp_path / "a_run" / "run.json").write_text("{}")
+    (tmp_path / "a_run" / ".lock").write_text("")  # a run's models folder: its run.json and its lock
     argv = [a.format(d=bad_files) for a in argv]
     argv = [argv[0], *TINY, *argv[1:]] if argv[0] == "train" else argv  # the flags tested come last and win
     assert expected.format(d=bad_files) in refused(argv, tmp_path)
