@@ -1150,13 +1150,9 @@ def train_and_save(
         tensorboard = check_train(config, plan.checkpoint, tensorboard)
         paths, run_lock, saved = open_run(plan, config)
         log = RunLog(config, paths, progress, tensorboard, saved)
-        if plan.paths is not None:
-            log.say(f"resuming {paths.name} at {plan.checkpoint.path.name}")
-        if plan.note:
-            log.say(
-                f"note: {plan.note}, so this resume is a new run, {shorter(paths.models_dir)} (its source stays "
-                "as it is)"
-            )
+        if plan.checkpoint is not None:
+            new = f"note: {plan.note}, so this resume is a new run, {shorter(paths.models_dir)} (its source unchanged)"
+            log.say(new if plan.note else f"resuming {paths.name} at {plan.checkpoint.path.name}")
         run_to_its_end(config, plan.checkpoint, log)
     except SaveError as error:  # a full disk, a folder made read-only or replaced by a file
         if log is None:
