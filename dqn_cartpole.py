@@ -147,12 +147,12 @@ def compiled(function):
             specs = [tf.TensorSpec([None] * np.ndim(a), np.asarray(a).dtype) for a in arrays]
             concrete = tf.function(function, input_signature=specs, jit_compile=True).get_concrete_function()
         tensors = [tf.constant(a, spec.dtype) for a, spec in zip(arrays, specs)]
-        mask = HOLD and HOLD(signal.SIG_BLOCK, STOP_SIGNALS)
+        held = HOLD and HOLD(signal.SIG_BLOCK, STOP_SIGNALS)
         try:
             return concrete(*tensors)
         finally:
             if HOLD:
-                HOLD(signal.SIG_SETMASK, mask)
+                HOLD(signal.SIG_SETMASK, held)
 
     return call
 

@@ -82,7 +82,7 @@ def test_a_periodic_checkpoint_resumes_exactly_too(tmp_path, uninterrupted):
     for path in (first.paths.log, *first.paths.models_dir.glob("best.*")):
         path.unlink()  # resume must not need anything but the checkpoint
     resumed = dqn.train_and_save(DEFAULT, resume=periodic, progress=False)  # an older checkpoint: a new run
-    assert resumed.paths.name == "CartPole-v1_2" and resumed.paths.models_dir.parent == tmp_path / "m"
+    assert resumed.paths.name == "CartPole-v1_2" and resumed.paths.models_dir.resolve().parent == tmp_path / "m"
     assert rows_without_wall_time(resumed.paths.log) == expected_rows
     assert all(
         np.array_equal(a, b) for a, b in zip(final_weights(resumed.paths.models_dir), expected_weights, strict=True)
