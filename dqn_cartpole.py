@@ -969,7 +969,6 @@ class RunLog(Bookkeeping):
         self.solved_stop = False  # a passed check ends training (early_stop)
         self.signal: int | None = None  # the signal that stopped training, if any
         self.save_error: SaveError | None = None  # a save that failed (a full disk): training stopped there
-        self.saved_own = False  # this run has a latest checkpoint of its own folder
         self.envs = {}  # the screen's and the check's, made on first use
         bar = {"unit": "step", "dynamic_ncols": True, "file": ERR, "disable": not progress}
         self.bar = tqdm(total=last_step(config), initial=saved.env_steps, **bar)
@@ -1094,7 +1093,6 @@ class RunLog(Bookkeeping):
             figure = plot_rewards(self.rows, self.threshold, self.checkpoints, self.best_episode)
             atomic_write(self.paths.plot, figure.savefig)
         self.paths.write_run_file(latest=path.name)
-        self.saved_own = True
 
     def save_best_if_due(self, run: Run) -> None:
         if self.best_due:
@@ -1161,7 +1159,7 @@ def train_and_save(
     finally:
         if log is not None:
             log.close()
-        if paths is not None and (log is None or not log.saved_own) and plan.paths is None:
+        if paths is not None and (log is None or log.last_checkpoint is None) and plan.paths is None:
             remove_folders([paths.models_dir, paths.plots_dir])  # a new run that saved nothing leaves nothing
         if run_lock is not None:
             run_lock.close()
@@ -1463,6 +1461,7 @@ def plot_rewards(rows: list[dict], threshold: float | None, checkpoints: list[in
 # ---- Playing a checkpoint: headless, into a GIF, or in a window -----------------------------
 def check_play(episodes: int, seed: int, max_steps: int | None, gif: str | None, human: bool) -> None:
     """Refuse, in one sentence, what play cannot do."""
+    gif_refused = gif is not None and gif_refusal(gif)
     for wrong, why in [
         (human and gif, "give --human or --gif, not both."),
         (
@@ -1473,9 +1472,9 @@ def check_play(episodes: int, seed: int, max_steps: int | None, gif: str | None,
         (episodes <= 0, f"--episodes must be a positive whole number, got {episodes}."),
         (max_steps is not None and max_steps <= 0, f"--max-steps must be a positive whole number, got {max_steps}."),
         (seed < 0, f"--seed must be a whole number of at least 0, got {seed}."),
-        (gif is not None, gif is not None and gif_refusal(gif)),
+        (gif_refused, gif_refused),
     ]:
-        if wrong and why:
+        if wrong:
             raise ValueError(why)
 
 
