@@ -79,16 +79,21 @@ def test_the_notebook_runs_top_to_bottom(monkeypatch, tmp_path):
     assert max(len(source.splitlines()) for source in sources) <= MAX_SOURCE_LINES
 
 
-def test_the_notebook_maps_the_article_and_offers_exercises():
-    """The article's loop beside ours, and "try it" exercises (one the linear Q-function), not run by default."""
+def test_the_notebook_maps_the_article_and_answers_its_exercises():
+    """The article's loop beside ours, and "try it" exercises (one the linear Q-function): the notebook runs each
+    below the list, then answers each under a <details> block, so a learner predicts before reading its numbers."""
     notebook = nbformat.read(NOTEBOOK, as_version=4)
     prose = "\n".join(cell.source for cell in notebook.cells if cell.cell_type == "markdown")
     for article_line in ("model.predict", "targets[range(batch), action]", "model.fit", "done"):
         assert article_line in prose
     assert "batch_dims=1" in prose and "double_dqn=True" in prose and "--human" in prose
-    exercises = [line for line in prose.splitlines() if line[:1].isdigit() and "`try_it(" in line]
+    cells = notebook.cells
+    listed = next(i for i, cell in enumerate(cells) if cell.cell_type == "markdown" and "`try_it(" in cell.source)
+    exercises = [line for line in cells[listed].source.splitlines() if line[:1].isdigit() and "`try_it(" in line]
     assert 3 <= len(exercises) <= 5 and any("hidden_units=()" in line for line in exercises)
-    assert not any("try_it(hidden_units=())" in source for source in code_cells(notebook))
+    runs = next(i for i, c in enumerate(cells) if c.cell_type == "code" and "dict(hidden_units=())" in c.source)
+    answers = next(cell.source for cell in cells[runs + 1 :] if cell.cell_type == "markdown")
+    assert listed < runs and answers.count("<details>") == answers.count("</details>") == len(exercises)
 
 
 def test_the_committed_outputs_show_the_script_as_it_is_now():
