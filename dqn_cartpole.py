@@ -1454,11 +1454,11 @@ def plot_rewards(rows: list[dict], threshold: float | None, checkpoints: list[in
         ax.plot(best[-1][0], best[-1][1], "*", color="tab:red", ms=16, label=f"best.keras (episode {best_episode})")
     if x == "episode" and len(xs) > 1:  # env steps along the top: the screens' clock (one each eval_every)
         steps = [r["env_steps"] for r in episodes]
-        to_steps, to_episodes = (lambda e: np.interp(e, xs, steps)), (lambda s: np.interp(s, steps, xs))
-        top = ax.secondary_xaxis("top", functions=(to_steps, to_episodes))
         unit = 10 ** len(str(steps[-1] // 3))  # 16,312 env steps: labels every 5,000, ticks every 1,000
-        top.set_xticks(np.arange(0, steps[-1] + 1, unit // 2))
-        top.set_xticks(np.arange(0, steps[-1] + 1, unit // 10), minor=True)
+        major, minor = np.arange(0, steps[-1] + 1, unit // 2), np.arange(0, steps[-1] + 1, unit // 10)
+        top = ax.secondary_xaxis("top")  # the episode axis again, ticked where those env steps were reached
+        top.set_xticks(np.interp(major, steps, xs), labels=[f"{m:,}" for m in major])
+        top.set_xticks(np.interp(minor, steps, xs), minor=True)
         top.set_xlabel("env steps")
     ax.set(xlabel=x.replace("_", " "), ylabel="return", title="DQN training")
     ax.grid(alpha=0.3)

@@ -113,7 +113,7 @@ def data_flow_labels(config) -> dict[str, str]:
         f"{number(config.steps_per_execution)} mini-batches of {number(config.batch_size)}",
         "online": "online network\nQ(s, a)",
         "target": "target network\nQ_target(s′, ·)",
-        "td_target": f"TD target r + γ·Q_target(s′, a′),\n{picked};\nγ = {number(config.gamma)}",
+        "td_target": f"TD target r + γ·Q_target(s′, a′)·(1 − terminated),\n{picked};\nγ = {number(config.gamma)}",
         "loss": f"{'Huber loss' if config.loss == 'huber' else 'squared error'}\non Q(s, a) of the taken action",
         "adam": f"Adam (lr {number(config.learning_rate)},\ngradient norm clipped at {number(config.max_grad_norm)})",
         "update": "new weights",

@@ -5,6 +5,7 @@ import importlib.util
 import subprocess
 import sys
 
+import numpy as np
 from conftest import ROOT, headless_env
 
 import dqn_cartpole as dqn
@@ -43,3 +44,20 @@ def test_the_data_flow_numbers_come_from_the_config():
 def test_the_pictures_are_committed():
     for name in PICTURES:
         assert (ROOT / "plots" / name).is_file()
+
+
+def test_the_reward_plots_env_steps_sit_above_the_episodes_that_reached_them():
+    """§9 reads screens against the top axis: its ticks must be where the run passed those env steps."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    lengths = [10] * 50 + [300] * 50  # short episodes, then long ones: the axis is far from linear
+    steps = np.cumsum(lengths)
+    rows = [{"episode": e, "env_steps": int(s), "return": 1.0, "eval_return": ""} for e, s in enumerate(steps, 1)]
+    fig = dqn.plot_rewards(rows, 475, [], None)
+    FigureCanvasAgg(fig).draw()
+    ax, top = fig.axes[0], fig.axes[0].child_axes[0]
+    labels = [int(label.get_text().replace(",", "")) for label in top.get_xticklabels()]
+    assert len(labels) >= 3
+    for tick, label in zip(top.get_xticks(), labels, strict=True):
+        drawn = ax.transData.inverted().transform(top.transData.transform((tick, 0)))[0]  # as an episode
+        assert abs(drawn - np.interp(label, steps, range(1, 101))) < 0.01
