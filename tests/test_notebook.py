@@ -122,7 +122,7 @@ def test_sitting_1_ends_before_the_engineering_begins():
     end = next(i for i, cell in enumerate(cells) if "**End of sitting 1.**" in cell.source)
     core = "".join(cell.source for cell in cells[:end])
     assert "## 9." in core and "## 10." not in core
-    # §7 shows learn's loop of K gradient steps (tf.range, read as a Python for); why it is compiled waits for §11
+    # §7 uses learn as one call of K gradient steps; its loop (tf.range) and why it is compiled wait for §11
     assert "SeedSequence" not in core and "optimizer.build" not in core and "XLA" not in core
 
 
