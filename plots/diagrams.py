@@ -113,10 +113,11 @@ def data_flow_labels(config) -> dict[str, str]:
         f"{number(config.steps_per_execution)} mini-batches of {number(config.batch_size)}",
         "online": "online network\nQ(s, a)",
         "target": "target network\nQ_target(s′, ·)",
-        "td_target": f"TD target r + γ·Q_target(s′, a′)·(1 − terminated),\n{picked};\nγ = {number(config.gamma)}",
+        "td_target": f"TD target\nr + γ·Q_target(s′, a′)·(1 − terminated),\n{picked};\nγ = {number(config.gamma)}",
         "loss": f"{'Huber loss' if config.loss == 'huber' else 'squared error'}\non Q(s, a) of the taken action",
         "adam": f"Adam (lr {number(config.learning_rate)},\ngradient norm clipped at {number(config.max_grad_norm)})",
         "update": "new weights",
+        "q_taken": "Q(s, a)",
         "polyak": f"Polyak, after each gradient step:\ntarget ← {number(config.target_tau)}·online"
         f" + {number(1 - config.target_tau)}·target",
         "epsilon": f"ε-greedy actions\n(ε {number(config.epsilon_start)} → {number(config.epsilon_end)}\n{decay})",
@@ -136,7 +137,7 @@ def draw_data_flow(path: Path, labels: dict[str, str]) -> None:
         "epsilon": (1.6, 4.4, 2.8, 1.0),
         "online": (5.0, 4.4, 2.0, 0.75),
         "target": (8.6, 4.4, 2.2, 0.75),
-        "td_target": (6.9, 2.4, 4.8, 1.0),
+        "td_target": (7.25, 2.4, 4.1, 1.2),
         "loss": (7.4, 0.7, 3.6, 0.75),
         "adam": (2.6, 0.7, 3.6, 0.75),
     }
@@ -164,9 +165,11 @@ def draw_data_flow(path: Path, labels: dict[str, str]) -> None:
     label("batches", (7.0, 5.45))
     arrow(ax, edge("online", "r"), edge("target", "l"), color=BLUE)
     label("polyak", (6.75, 3.7), color=BLUE)
-    arrow(ax, (5.0, 4.0), (5.3, 2.95))  # both networks into the TD target
-    arrow(ax, (8.6, 4.0), (8.3, 2.95))
-    arrow(ax, (7.4, 1.85), (7.4, 1.12))
+    arrow(ax, (5.3, 4.0), (5.6, 3.07))  # both networks into the TD target
+    arrow(ax, (8.6, 4.0), (8.3, 3.07))
+    arrow(ax, (4.6, 4.0), (5.9, 1.12), connectionstyle="arc3,rad=0.25")  # Q(s, a) into the loss
+    label("q_taken", (4.55, 2.2))
+    arrow(ax, (7.4, 1.73), (7.4, 1.12))
     arrow(ax, edge("loss", "l"), edge("adam", "r"))
     arrow(ax, (1.6, 1.12), (4.1, 4.0), connectionstyle="arc3,rad=-0.05")
     label("update", (2.75, 2.3), rotation=50)

@@ -89,8 +89,8 @@ ALLOWED = {
     "`try_it(memory_size=200, learning_starts=200)`": "exercise 4's command: the exercises are not run here",
     "`--total-steps 200000`": "the room the prose suggests giving LunarLander: a flag for the reader's command",
     # the README's learner part
-    "(about 80 minutes)": "a reading time that cold readers estimated, no program's output",
-    "(about 7 minutes)": "a reading time that cold readers estimated, no program's output",
+    "(about 100 minutes)": "a reading time that cold readers estimated, no program's output",
+    "(about 8 minutes)": "a reading time that cold readers estimated, no program's output",
     "about 45 minutes": "a reading time that cold readers estimated, no program's output",
     "about 35)": "a reading time that cold readers estimated, no program's output",
     "straight through (about 15)": "a reading time that cold readers estimated, no program's output",
