@@ -86,7 +86,7 @@ ALLOWED = {
     "their 20-episode mean": "the plot's rolling window, named in its legend (plot_rewards: window 20)",
     "copied it every 10,000 gradient": "the Nature paper's C, a fact of the paper",
     # commands the prose gives the reader to run, which the notebook does not run
-    "`try_it(memory_size=200, learning_starts=200)`": "exercise 4's command: the exercises are not run here",
+    "`try_it(memory_size=200, learning_starts=200)`": "exercise 4's command, listed above the cell that runs it",
     "`--total-steps 200000`": "the room the prose suggests giving LunarLander: a flag for the reader's command",
     # the README's learner part
     "(about 100 minutes)": "a reading time that cold readers estimated, no program's output",
